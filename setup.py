@@ -45,7 +45,6 @@ setup(
     zip_safe=True,
     maintainer='skd_ros maintainers',
     maintainer_email='skd-ros@example.com',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'skd_detector = skd_ros.nodes.detector_node:main',
