@@ -1,0 +1,367 @@
+"""Descriptor matching, RANSAC (per the evaluation protocol), ICP refinement and pose errors.
+
+Convention: a transform ``T`` (4x4) maps points of the *source* cloud into the *target* frame,
+``x_target = R x_source + t``, as in ``pairs_refined.txt`` where ``T_i_j`` maps scan j into scan i.
+
+RANSAC follows the reference scripts (Kovesi's ``ransac.m`` with ``ransacfitRt.m``, used by
+3DFeat-Net and USIP): 3-point Kabsch hypotheses, inlier if the residual is strictly below the
+threshold, the best model is the last one with the most inliers (``>=``), the adaptive trial count
+``N = log(1 - p) / log(1 - w^3)`` is recomputed from the best inlier fraction ``w`` after every
+trial, clamped to ``[min_iterations, max_iterations]``, and a final least-squares fit on the best
+model's inliers. Hypotheses are drawn up front and evaluated in batches, so the result does not
+depend on the batch size; ``iterations`` is exactly the trial at which the sequential loop stops.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+SAMPLE_SIZE = 3
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    """RANSAC knobs; defaults are the protocol's numbers."""
+
+    inlier_threshold: float = 1.0
+    confidence: float = 0.99
+    min_iterations: int = 10
+    max_iterations: int = 10_000
+    batch_size: int = 500
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field out of range."""
+        if not self.inlier_threshold > 0:
+            raise ValueError(f'RansacConfig.inlier_threshold={self.inlier_threshold}: must be > 0')
+        if not 0 < self.confidence < 1:
+            raise ValueError(f'RansacConfig.confidence={self.confidence}: must be in (0, 1)')
+        if not 1 <= self.min_iterations <= self.max_iterations:
+            raise ValueError(
+                f'RansacConfig.min_iterations={self.min_iterations}, max_iterations='
+                f'{self.max_iterations}: need 1 <= min_iterations <= max_iterations'
+            )
+        if self.batch_size < 1:
+            raise ValueError(f'RansacConfig.batch_size={self.batch_size}: must be >= 1')
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of RANSAC on putative correspondences.
+
+    ``inliers`` is the inlier mask of the best hypothesis (as the reference reports it);
+    ``transform`` is the least-squares refit on those inliers. ``success`` means a model with at
+    least three inliers was found, not that the pose is right (see ``pose_errors``).
+    """
+
+    transform: np.ndarray
+    inliers: np.ndarray
+    num_inliers: int
+    inlier_ratio: float
+    iterations: int
+    time_ms: float
+    success: bool
+
+
+@dataclass
+class IcpResult:
+    """Outcome of ICP refinement (Open3D)."""
+
+    transform: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    time_ms: float
+
+
+@dataclass(frozen=True)
+class PoseErrors:
+    """Errors of an estimated transform against the ground truth.
+
+    ``rte_m``: ``||t_est - t_gt||``. ``rre_deg``: geodesic angle of ``R_gt^T R_est``.
+    ``rre_euler_deg``: the reference scripts' measure, the sum of the absolute ZYX Euler angles
+    of ``R_gt^T R_est`` (MATLAB ``rotm2eul``), in degrees.
+    """
+
+    rte_m: float
+    rre_deg: float
+    rre_euler_deg: float
+
+
+def nearest_neighbors(
+    queries: np.ndarray, points: np.ndarray, chunk: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact Euclidean nearest neighbour of each query row among ``points`` rows (any dimension).
+
+    Returns ``(distance (Q,), index (Q,) int64)``; empty ``points`` gives ``inf`` and ``-1``.
+    Brute force in float64 chunks of queries, so memory stays at ``chunk x P``.
+    """
+    queries = np.asarray(queries, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    num_queries = queries.shape[0]
+    if points.shape[0] == 0 or num_queries == 0:
+        return np.full(num_queries, np.inf), np.full(num_queries, -1, dtype=np.int64)
+    point_sq = np.einsum('ij,ij->i', points, points)
+    dist = np.empty(num_queries)
+    index = np.empty(num_queries, dtype=np.int64)
+    for start in range(0, num_queries, chunk):
+        q = queries[start : start + chunk]
+        d2 = np.einsum('ij,ij->i', q, q)[:, None] + point_sq[None, :] - 2.0 * q @ points.T
+        best = np.argmin(d2, axis=1)
+        index[start : start + chunk] = best
+        # Recompute the winning distance exactly (the expansion loses precision at large norms).
+        dist[start : start + chunk] = np.linalg.norm(q - points[best], axis=1)
+    return dist, index
+
+
+def match_descriptors(
+    query: np.ndarray, reference: np.ndarray, mutual: bool = False
+) -> np.ndarray:
+    """Nearest-neighbour descriptor matches ``(M, 2)`` int64: ``[query index, reference index]``.
+
+    Every query row gets its nearest reference row; with ``mutual`` only pairs that are each
+    other's nearest neighbour are kept.
+    """
+    _, forward = nearest_neighbors(query, reference)
+    matches = np.stack([np.arange(len(forward), dtype=np.int64), forward], axis=1)
+    matches = matches[forward >= 0]
+    if mutual and len(matches):
+        _, backward = nearest_neighbors(reference, query)
+        matches = matches[backward[matches[:, 1]] == matches[:, 0]]
+    return matches
+
+
+def kabsch(
+    source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid transform with ``target ~ R source + t`` (batched over leading dims).
+
+    ``source``, ``target``: ``(..., n, 3)``; ``weights``: ``(..., n)`` or None (0/1 masks work).
+    Returns ``R (..., 3, 3)`` (a proper rotation, det +1) and ``t (..., 3)``.
+    """
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    if weights is None:
+        weights = np.ones(source.shape[:-1])
+    w = np.asarray(weights, dtype=np.float64)[..., None]
+    w_sum = np.maximum(w.sum(axis=-2, keepdims=True), 1e-12)
+    source_mean = (w * source).sum(axis=-2, keepdims=True) / w_sum
+    target_mean = (w * target).sum(axis=-2, keepdims=True) / w_sum
+    cov = np.swapaxes(w * (source - source_mean), -1, -2) @ (target - target_mean)
+    u, _, vt = np.linalg.svd(cov)
+    det = np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2))
+    fix = np.ones(u.shape[:-2] + (3,))
+    fix[..., 2] = np.sign(det) + (det == 0)
+    rotation = np.swapaxes(vt, -1, -2) @ (fix[..., :, None] * np.swapaxes(u, -1, -2))
+    translation = target_mean[..., 0, :] - np.einsum(
+        '...ij,...j->...i', rotation, source_mean[..., 0, :]
+    )
+    return rotation, translation
+
+
+def ransac_trials_needed(
+    inlier_fraction: np.ndarray | float,
+    confidence: float = 0.99,
+    min_iterations: int = 10,
+    max_iterations: int = 10_000,
+) -> np.ndarray:
+    """Adaptive trial count ``log(1 - p) / log(1 - w^3)`` clamped to the bounds (float result).
+
+    The probability term is clamped to ``[eps, 1 - eps]`` as in the reference, so ``w = 0`` gives
+    the cap and ``w = 1`` gives the floor.
+    """
+    eps = np.finfo(np.float64).eps
+    w = np.asarray(inlier_fraction, dtype=np.float64)
+    p_no_outliers = np.clip(1.0 - w**SAMPLE_SIZE, eps, 1.0 - eps)
+    trials = np.log(1.0 - confidence) / np.log(p_no_outliers)
+    return np.clip(trials, min_iterations, max_iterations)
+
+
+def to_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Pack ``R (3,3)`` and ``t (3,)`` into a 4x4 homogeneous matrix."""
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = translation
+    return transform
+
+
+def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to ``(N, 3)`` points."""
+    points = np.asarray(points, dtype=np.float64)
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def _sample_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """Draw ``count`` uniform triples of distinct indices in ``[0, n)``: ``(count, 3)``."""
+    a = rng.integers(0, n, count)
+    b = rng.integers(0, n - 1, count)
+    b += b >= a
+    c = rng.integers(0, n - 2, count)
+    low, high = np.minimum(a, b), np.maximum(a, b)
+    c += c >= low
+    c += c >= high
+    return np.stack([a, b, c], axis=1)
+
+
+def ransac(
+    source: np.ndarray, target: np.ndarray, config: RansacConfig | None = None
+) -> RegistrationResult:
+    """Robust rigid transform from putative correspondences ``source[m] <-> target[m]``."""
+    config = config or RansacConfig()
+    config.validate()
+    start = time.perf_counter()
+    source = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    target = np.asarray(target, dtype=np.float64).reshape(-1, 3)
+    n = len(source)
+    if n < SAMPLE_SIZE:
+        return RegistrationResult(
+            np.eye(4), np.zeros(n, bool), 0, 0.0, 0, _ms_since(start), success=False
+        )
+    if n == SAMPLE_SIZE:
+        rotation, translation = kabsch(source, target)
+        return RegistrationResult(
+            to_matrix(rotation, translation), np.ones(n, bool), n, 1.0, 0, _ms_since(start), True
+        )
+
+    rng = np.random.default_rng(config.seed)
+    triples = _sample_triples(rng, n, config.max_iterations)
+    best_count, best_rt, stop = -1, None, config.max_iterations
+    for first in range(0, config.max_iterations, config.batch_size):
+        idx = triples[first : first + config.batch_size]
+        rotation, translation = kabsch(source[idx], target[idx])
+        residual = np.linalg.norm(
+            np.einsum('bij,mj->bmi', rotation, source) + translation[:, None] - target, axis=2
+        )
+        counts = (residual < config.inlier_threshold).sum(axis=1)
+        # Sequential emulation: running best -> trial count needed after each trial.
+        running_best = np.maximum.accumulate(np.maximum(counts, best_count))
+        needed = ransac_trials_needed(
+            running_best / n, config.confidence, config.min_iterations, config.max_iterations
+        )
+        trial_number = first + 1 + np.arange(len(idx))
+        done = np.flatnonzero(needed <= trial_number)
+        last = done[0] if len(done) else len(idx) - 1
+        window = counts[: last + 1]
+        if window.max() >= best_count:
+            winner = last - int(np.argmax(window[::-1]))  # latest trial among ties (>=)
+            best_count = int(window[winner])
+            best_rt = (rotation[winner], translation[winner])
+        if len(done):
+            stop = int(trial_number[last])
+            break
+
+    inliers = _residual(best_rt, source, target) < config.inlier_threshold
+    num_inliers = int(inliers.sum())
+    if num_inliers < SAMPLE_SIZE:
+        return RegistrationResult(
+            np.eye(4), np.zeros(n, bool), 0, 0.0, stop, _ms_since(start), success=False
+        )
+    rotation, translation = kabsch(source[inliers], target[inliers])
+    return RegistrationResult(
+        transform=to_matrix(rotation, translation),
+        inliers=inliers,
+        num_inliers=num_inliers,
+        inlier_ratio=num_inliers / n,
+        iterations=stop,
+        time_ms=_ms_since(start),
+        success=True,
+    )
+
+
+def register(
+    source_xyz: np.ndarray,
+    source_descriptor: np.ndarray,
+    target_xyz: np.ndarray,
+    target_descriptor: np.ndarray,
+    config: RansacConfig | None = None,
+    mutual: bool = False,
+) -> RegistrationResult:
+    """Match target keypoints to their nearest source descriptor, then RANSAC source -> target.
+
+    The anchors are the target's keypoints, as in the reference scripts (cloud 1 matched into
+    cloud 2); ``result.inliers`` indexes those matches in target order.
+    """
+    start = time.perf_counter()
+    matches = match_descriptors(target_descriptor, source_descriptor, mutual=mutual)
+    result = ransac(
+        np.asarray(source_xyz)[matches[:, 1]], np.asarray(target_xyz)[matches[:, 0]], config
+    )
+    result.time_ms = _ms_since(start)
+    return result
+
+
+def refine_icp(
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    initial: np.ndarray,
+    max_distance: float = 1.0,
+    method: str = 'point_to_plane',
+    max_iterations: int = 30,
+    normal_radius: float = 1.0,
+) -> IcpResult:
+    """Refine ``initial`` (source -> target) with Open3D ICP on the full clouds.
+
+    ``method`` is ``'point_to_point'`` or ``'point_to_plane'`` (target normals are estimated
+    with a hybrid radius/30-neighbour search).
+    """
+    if method not in ('point_to_point', 'point_to_plane'):
+        raise ValueError(f"refine_icp method={method!r}: use 'point_to_point' or 'point_to_plane'")
+    start = time.perf_counter()
+    source = _o3d_cloud(source_points)
+    target = _o3d_cloud(target_points)
+    if method == 'point_to_plane':
+        target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(normal_radius, 30))
+        estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    else:
+        estimation = o3d.pipelines.registration.TransformationEstimationPointToPoint()
+    result = o3d.pipelines.registration.registration_icp(
+        source,
+        target,
+        max_distance,
+        np.asarray(initial, dtype=np.float64),
+        estimation,
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=max_iterations),
+    )
+    return IcpResult(
+        np.asarray(result.transformation).copy(),
+        float(result.fitness),
+        float(result.inlier_rmse),
+        _ms_since(start),
+    )
+
+
+def rotation_to_euler_zyx(rotation: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles ``[yaw, pitch, roll]`` (rad), ``R = Rz Ry Rx``, like ``rotm2eul``."""
+    pitch = np.arcsin(np.clip(-rotation[2, 0], -1.0, 1.0))
+    yaw = np.arctan2(rotation[1, 0], rotation[0, 0])
+    roll = np.arctan2(rotation[2, 1], rotation[2, 2])
+    return np.array([yaw, pitch, roll])
+
+
+def pose_errors(estimate: np.ndarray, ground_truth: np.ndarray) -> PoseErrors:
+    """RTE (m), geodesic RRE (deg) and the reference's Euler-sum RRE (deg) of 4x4 poses."""
+    delta = ground_truth[:3, :3].T @ estimate[:3, :3]
+    cos_angle = np.clip((np.trace(delta) - 1.0) / 2.0, -1.0, 1.0)
+    return PoseErrors(
+        rte_m=float(np.linalg.norm(estimate[:3, 3] - ground_truth[:3, 3])),
+        rre_deg=float(np.degrees(np.arccos(cos_angle))),
+        rre_euler_deg=float(np.degrees(np.abs(rotation_to_euler_zyx(delta)).sum())),
+    )
+
+
+def _residual(rt: tuple[np.ndarray, np.ndarray], source: np.ndarray, target: np.ndarray):
+    rotation, translation = rt
+    return np.linalg.norm(source @ rotation.T + translation - target, axis=1)
+
+
+def _o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)[:, :3])
+    return cloud
+
+
+def _ms_since(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
