@@ -1,0 +1,164 @@
+"""What both nodes share: the one-slot mailbox and its worker thread, QoS, counters, main().
+
+The executor thread never runs inference or RANSAC: a subscription callback only puts the newest
+message into a :class:`Worker`'s one-slot mailbox; the worker thread takes it, processes it and
+publishes. When messages arrive faster than they are processed, the newest replaces the waiting
+one (a drop, counted); there is never more than one message waiting.
+"""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Header
+
+RELIABILITY = {
+    'best_effort': ReliabilityPolicy.BEST_EFFORT,
+    'reliable': ReliabilityPolicy.RELIABLE,
+}
+
+
+class Mailbox:
+    """A one-slot mailbox: :meth:`put` replaces a waiting item, :meth:`take` blocks for one."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Any = None
+        self._closed = False
+
+    def put(self, item: Any) -> bool:
+        """Store ``item``; return True when it replaced an item nobody had taken (a drop)."""
+        with self._cond:
+            dropped = self._item is not None
+            self._item = item
+            self._cond.notify()
+        return dropped
+
+    def take(self) -> Any:
+        """Wait for an item and return it; return None once the mailbox is closed."""
+        with self._cond:
+            while self._item is None and not self._closed:
+                self._cond.wait()
+            item, self._item = self._item, None
+            return None if self._closed else item
+
+    def close(self) -> None:
+        """Wake the taker and make every later :meth:`take` return None."""
+        with self._cond:
+            self._closed = True
+            self._item = None
+            self._cond.notify_all()
+
+
+class Worker:
+    """A thread that calls ``handle(item)`` for each item taken from its mailbox."""
+
+    def __init__(self, name: str, handle: Callable[[Any], None]) -> None:
+        self.mailbox = Mailbox()
+        self._handle = handle
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while (item := self.mailbox.take()) is not None:
+            self._handle(item)
+
+    def stop(self) -> None:
+        """Close the mailbox and wait for the item in progress, if any, to finish."""
+        self.mailbox.close()
+        self._thread.join()
+
+
+class ScanStats:
+    """Thread-safe counters and a window of recent latencies, for diagnostics and logs."""
+
+    def __init__(self, counters: Sequence[str], window: int = 100) -> None:
+        self._lock = threading.Lock()
+        self._counts = dict.fromkeys(counters, 0)
+        self._latency_ms: deque[float] = deque(maxlen=window)
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name``."""
+        with self._lock:
+            self._counts[name] += n
+
+    def latency(self, ms: float) -> None:
+        """Record one scan's latency in milliseconds."""
+        with self._lock:
+            self._latency_ms.append(ms)
+
+    def snapshot(self) -> tuple[dict[str, int], float | None]:
+        """Return (a copy of the counters, the median of the recent latencies or None)."""
+        with self._lock:
+            latencies = list(self._latency_ms)
+            counts = dict(self._counts)
+        return counts, statistics.median(latencies) if latencies else None
+
+
+def input_qos(reliability: str, depth: int) -> QoSProfile:
+    """QoS of an input subscription: keep-last ``depth``, volatile, the given reliability."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=RELIABILITY[reliability]
+    )
+
+
+def output_qos(depth: int) -> QoSProfile:
+    """QoS of the outputs: reliable keep-last, matched by best-effort and reliable readers."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE
+    )
+
+
+def diagnostic_array(
+    stamp: Any, name: str, level: bytes, message: str, values: dict[str, Any]
+) -> DiagnosticArray:
+    """One DiagnosticStatus (``hardware_id`` = node name) wrapped in a DiagnosticArray."""
+    status = DiagnosticStatus(
+        level=level,
+        name=name,
+        message=message,
+        hardware_id=name.split(':')[0],
+        values=[KeyValue(key=key, value=str(value)) for key, value in values.items()],
+    )
+    return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+
+def monotonic_ms() -> float:
+    """Milliseconds on the monotonic clock (for latencies)."""
+    return time.monotonic() * 1e3
+
+
+def spin(node_class: Callable[[], LifecycleNode], args: Sequence[str] | None = None) -> None:
+    """Run a lifecycle node; configure and activate it at once when its ``autostart`` is true.
+
+    The node class defines the ``autostart`` parameter and a ``finalized`` flag (set by its
+    ``on_shutdown``), so the shutdown transition runs exactly once however the process ends.
+    """
+    rclpy.init(args=args)
+    node = node_class()
+    if node.get_parameter('autostart').value:
+        if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            node.trigger_activate()
+        else:
+            node.get_logger().error('autostart: configure failed; the node stays unconfigured')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if not node.finalized:
+            node.trigger_shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()

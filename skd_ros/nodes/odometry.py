@@ -1,0 +1,185 @@
+"""Scan-to-reference odometry from keypoints and descriptors; no rclpy (tested without ROS).
+
+Each scan is registered (matching + RANSAC, :func:`skd_ros.registration.register`) against a
+reference scan: the previous scan (``match_to='previous'``), or the current keyframe
+(``match_to='keyframe'``: a scan becomes the keyframe once it is ``keyframe_distance`` metres or
+``keyframe_angle_deg`` degrees from the last one). ``pose = reference.pose @ T_reference_scan``.
+
+Failure policy: a registration with fewer than ``min_inliers`` inliers or an inlier ratio below
+``min_inlier_ratio`` is a failure. Its scan gets a *predicted* pose (``on_failure='hold'``: the
+previous pose; ``'constant_velocity'``: the previous pose times the last good per-scan motion)
+and never becomes a reference, so a bad registration cannot enter the pose chain; the next scan
+is matched against the last good reference again. After ``max_failures`` failures in a row the
+reference is re-anchored at the current scan and its predicted pose (the chain then continues
+from that guess, and says so).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skd_ros.registration import RansacConfig, RegistrationResult, refine_icp, register
+
+ON_FAILURE = ('hold', 'constant_velocity')
+MATCH_TO = ('previous', 'keyframe')
+
+
+class OdometryConfigError(ValueError):
+    """An OdometryConfig field out of range; the message names the field."""
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Knobs of the odometry chain; RANSAC defaults are the evaluation protocol's."""
+
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    mutual: bool = False
+    min_inliers: int = 10
+    min_inlier_ratio: float = 0.02
+    on_failure: str = 'constant_velocity'
+    max_failures: int = 3
+    match_to: str = 'previous'
+    keyframe_distance: float = 2.0
+    keyframe_angle_deg: float = 10.0
+    icp_refine: bool = False
+    icp_max_distance: float = 1.0
+    icp_voxel_size: float = 0.5
+
+    def validate(self) -> None:
+        """Raise OdometryConfigError naming the first bad field."""
+        try:
+            self.ransac.validate()
+        except ValueError as exc:
+            raise OdometryConfigError(str(exc)) from exc
+        checks = [
+            ('min_inliers', self.min_inliers >= 3, 'must be >= 3 (a rigid transform needs 3)'),
+            ('min_inlier_ratio', 0 <= self.min_inlier_ratio <= 1, 'must be in [0, 1]'),
+            ('on_failure', self.on_failure in ON_FAILURE, f'must be one of {ON_FAILURE}'),
+            ('max_failures', self.max_failures >= 1, 'must be >= 1'),
+            ('match_to', self.match_to in MATCH_TO, f'must be one of {MATCH_TO}'),
+            ('keyframe_distance', self.keyframe_distance >= 0, 'must be >= 0'),
+            ('keyframe_angle_deg', self.keyframe_angle_deg >= 0, 'must be >= 0'),
+            ('icp_max_distance', self.icp_max_distance > 0, 'must be > 0'),
+            ('icp_voxel_size', self.icp_voxel_size >= 0, 'must be >= 0'),
+        ]
+        for name, ok, rule in checks:
+            if not ok:
+                raise OdometryConfigError(f'OdometryConfig.{name}={getattr(self, name)!r}: {rule}')
+
+
+@dataclass
+class Frame:
+    """A reference scan: keypoints, descriptors, optional raw cloud, and its pose in odom."""
+
+    xyz: np.ndarray
+    descriptor: np.ndarray
+    cloud: np.ndarray | None
+    pose: np.ndarray
+
+
+@dataclass
+class Step:
+    """What one scan gave: its pose in odom, the motion since the previous scan, and why."""
+
+    pose: np.ndarray
+    relative: np.ndarray
+    ok: bool
+    status: str
+    result: RegistrationResult | None = None
+    icp_fitness: float | None = None
+    failures: int = 0
+
+
+class OdometryChain:
+    """Chains scan-to-reference registrations into poses (see the module docstring)."""
+
+    def __init__(self, config: OdometryConfig) -> None:
+        config.validate()
+        self.config = config
+        self._reference: Frame | None = None
+        self._pose = np.eye(4)
+        self._velocity = np.eye(4)  # last good motion between consecutive scans
+        self._previous_ok = False
+        self._failures = 0
+
+    def step(
+        self, xyz: np.ndarray, descriptor: np.ndarray, cloud: np.ndarray | None = None
+    ) -> Step:
+        """Register one scan (keypoints ``xyz`` (K, 3), ``descriptor`` (K, D)) and chain it."""
+        if cloud is not None and self.config.icp_refine:
+            cloud = voxel_downsample(cloud, self.config.icp_voxel_size)
+        previous = self._pose
+        if self._reference is None:
+            self._reference = Frame(xyz, descriptor, cloud, np.eye(4))
+            self._pose, self._previous_ok = np.eye(4), True
+            return Step(np.eye(4), np.eye(4), True, 'first scan: the origin of odom')
+        reference = self._reference
+        result = register(
+            xyz,
+            descriptor,
+            reference.xyz,
+            reference.descriptor,
+            self.config.ransac,
+            self.config.mutual,
+        )
+        ok, status = self._judge(result)
+        if not ok:
+            return self._fail(previous, status, result, Frame(xyz, descriptor, cloud, previous))
+        transform, fitness = result.transform, None
+        if self.config.icp_refine and cloud is not None and reference.cloud is not None:
+            icp = refine_icp(cloud, reference.cloud, transform, self.config.icp_max_distance)
+            transform, fitness = icp.transform, icp.fitness
+        pose = reference.pose @ transform
+        relative = np.linalg.inv(previous) @ pose
+        if self._previous_ok:
+            self._velocity = relative
+        self._pose, self._previous_ok, self._failures = pose, True, 0
+        if self.config.match_to == 'previous' or self._far(transform):
+            self._reference = Frame(xyz, descriptor, cloud, pose)
+        return Step(pose, relative, True, status, result, fitness)
+
+    def _judge(self, result: RegistrationResult) -> tuple[bool, str]:
+        config = self.config
+        if not result.success or result.num_inliers < config.min_inliers:
+            return False, f'{result.num_inliers} inliers < min_inliers {config.min_inliers}'
+        if result.inlier_ratio < config.min_inlier_ratio:
+            return False, (
+                f'inlier ratio {result.inlier_ratio:.3f} < min_inlier_ratio '
+                f'{config.min_inlier_ratio}'
+            )
+        return True, 'registered'
+
+    def _fail(
+        self, previous: np.ndarray, status: str, result: RegistrationResult, scan: Frame
+    ) -> Step:
+        """Predict the pose of a scan that failed to register; re-anchor after too many."""
+        self._failures += 1
+        failures = self._failures
+        hold = self.config.on_failure == 'hold'
+        predicted = previous if hold else previous @ self._velocity
+        status = f'failed ({status}); pose predicted by {self.config.on_failure}'
+        if failures >= self.config.max_failures:
+            scan.pose = predicted
+            self._reference, self._failures = scan, 0
+            status += f'; {failures} failures in a row: re-anchored at this scan'
+        self._pose, self._previous_ok = predicted, False
+        relative = np.linalg.inv(previous) @ predicted
+        return Step(predicted, relative, False, status, result, failures=failures)
+
+    def _far(self, transform: np.ndarray) -> bool:
+        """Whether ``transform`` moves beyond the keyframe distance or angle."""
+        distance = float(np.linalg.norm(transform[:3, 3]))
+        cos = np.clip((np.trace(transform[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        angle = float(np.degrees(np.arccos(cos)))
+        return distance >= self.config.keyframe_distance or angle >= self.config.keyframe_angle_deg
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Keep the first point in each ``voxel_size`` cube (no-op for a size of 0)."""
+    if voxel_size <= 0 or len(points) == 0:
+        return points
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
