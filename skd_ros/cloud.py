@@ -119,7 +119,7 @@ def read_points(
         grid = grid[names]
     points = grid.reshape(-1)
     if skip_nans:
-        points = points[~_nan_mask(points)]
+        points = np.compress(~_nan_mask(points), points)
     return points
 
 
