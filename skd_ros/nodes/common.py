@@ -8,6 +8,7 @@ one (a drop, counted); there is never more than one message waiting.
 
 from __future__ import annotations
 
+import signal
 import statistics
 import threading
 import time
@@ -17,9 +18,10 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Header
 
 RELIABILITY = {
@@ -141,10 +143,14 @@ def monotonic_ms() -> float:
 def spin(node_class: Callable[[], LifecycleNode], args: Sequence[str] | None = None) -> None:
     """Run a lifecycle node; configure and activate it at once when its ``autostart`` is true.
 
-    The node class defines the ``autostart`` parameter and a ``finalized`` flag (set by its
-    ``on_shutdown``), so the shutdown transition runs exactly once however the process ends.
+    SIGINT and SIGTERM end the spin while the ROS context is still valid, so the node goes
+    through its shutdown transition (releasing what its state owns, joining its worker) before
+    rclpy shuts down. The node class defines the ``autostart`` parameter and a ``finalized`` flag
+    (set by its ``on_shutdown``), so the shutdown transition runs exactly once.
     """
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     node = node_class()
     if node.get_parameter('autostart').value:
         if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
@@ -155,10 +161,15 @@ def spin(node_class: Callable[[], LifecycleNode], args: Sequence[str] | None = N
     executor.add_node(node)
     try:
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:
         pass
     finally:
         if not node.finalized:
             node.trigger_shutdown()
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
