@@ -228,14 +228,13 @@ def ransac(
 
     rng = np.random.default_rng(config.seed)
     triples = _sample_triples(rng, n, config.max_iterations)
+    threshold_sq = config.inlier_threshold**2
     best_count, best_rt, stop = -1, None, config.max_iterations
     for first in range(0, config.max_iterations, config.batch_size):
         idx = triples[first : first + config.batch_size]
         rotation, translation = kabsch(source[idx], target[idx])
-        residual = np.linalg.norm(
-            np.einsum('bij,mj->bmi', rotation, source) + translation[:, None] - target, axis=2
-        )
-        counts = (residual < config.inlier_threshold).sum(axis=1)
+        moved = source @ np.swapaxes(rotation, 1, 2) + translation[:, None]
+        counts = (np.square(moved - target).sum(axis=2) < threshold_sq).sum(axis=1)
         # Sequential emulation: running best -> trial count needed after each trial.
         running_best = np.maximum.accumulate(np.maximum(counts, best_count))
         needed = ransac_trials_needed(
@@ -253,7 +252,9 @@ def ransac(
             stop = int(trial_number[last])
             break
 
-    inliers = _residual(best_rt, source, target) < config.inlier_threshold
+    rotation, translation = best_rt
+    residual_sq = np.square(source @ rotation.T + translation - target).sum(axis=1)
+    inliers = residual_sq < threshold_sq
     num_inliers = int(inliers.sum())
     if num_inliers < SAMPLE_SIZE:
         return RegistrationResult(
@@ -350,11 +351,6 @@ def pose_errors(estimate: np.ndarray, ground_truth: np.ndarray) -> PoseErrors:
         rre_deg=float(np.degrees(np.arccos(cos_angle))),
         rre_euler_deg=float(np.degrees(np.abs(rotation_to_euler_zyx(delta)).sum())),
     )
-
-
-def _residual(rt: tuple[np.ndarray, np.ndarray], source: np.ndarray, target: np.ndarray):
-    rotation, translation = rt
-    return np.linalg.norm(source @ rotation.T + translation - target, axis=1)
 
 
 def _o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:

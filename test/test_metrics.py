@@ -47,9 +47,8 @@ def test_matching_errors_by_hand():
 
 
 def test_matching_uses_descriptors_not_positions():
-    swapped = OTHER_DESC[
-        [2, 1, 0, 3]
-    ]  # anchor 0 -> other 2 (x = 12): 2 m; anchor 2 -> other 0 (x = 10.25): 1.75 m
+    # Anchor 0 -> other 2 (x = 12): 2 m; anchor 2 -> other 0 (x = 10.25): 1.75 m.
+    swapped = OTHER_DESC[[2, 1, 0, 3]]
     errors = matching_errors(ANCHOR_XYZ, ANCHOR_DESC, OTHER_XYZ, swapped, OTHER_CLOUD, SHIFT)
     np.testing.assert_allclose(errors, [2.0, 2.0, 1.75])
 

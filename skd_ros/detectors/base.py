@@ -1,0 +1,51 @@
+"""The one detector interface: choose keypoint indices (and scores) in a preprocessed cloud."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, NamedTuple
+
+import torch
+
+if TYPE_CHECKING:
+    from skd_ros.nn.featnet import FeatNet
+    from skd_ros.pipeline import PipelineConfig
+
+
+class Selection(NamedTuple):
+    """Chosen keypoints, ``index`` (K,) int64 into the cloud, ``score`` (K,) float32."""
+
+    index: torch.Tensor
+    score: torch.Tensor
+
+
+class Detector(ABC):
+    """A keypoint detector; built once from the pipeline config, then called per cloud.
+
+    ``select`` gets the preprocessed cloud (N,3) on the model's device and the shared 3DFeat-Net
+    (detectors may use it or not) and returns at most ``k`` keypoints, sorted by score.
+    Descriptors are not its business: the pipeline computes them at the chosen points.
+    """
+
+    name: str = ''
+
+    def __init__(self, config: PipelineConfig) -> None:
+        self.config = config
+
+    @abstractmethod
+    def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:
+        """Choose at most ``k`` keypoints of ``cloud``."""
+
+
+def empty_selection(device: torch.device | str) -> Selection:
+    """Return a selection with no keypoints."""
+    return Selection(
+        torch.zeros(0, dtype=torch.int64, device=device),
+        torch.zeros(0, dtype=torch.float32, device=device),
+    )
+
+
+def random_subset(n: int, m: int, seed: int, device: torch.device | str) -> torch.Tensor:
+    """``min(n, m)`` distinct indices in ``[0, n)``, uniform and reproducible for a seed."""
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randperm(n, generator=generator)[:m].to(device)

@@ -1,0 +1,201 @@
+"""The keypoint pipeline: points -> preprocess -> detector -> 3DFeat-Net descriptors -> Keypoints.
+
+This is the one place where a scan enters and keypoints leave. Stages (``Pipeline.run``):
+1. preprocess: drop non-finite rows, crop to ``[min_range, max_range]`` (3-D distance from the
+   sensor), grid-average on a ``voxel_size`` grid (3DFeat-Net's test preprocessing), then keep a
+   seeded random subset of at most ``max_points``;
+2. detect: the configured detector chooses keypoints in the preprocessed cloud;
+3. describe: the shared 3DFeat-Net regresses the orientation at each keypoint and computes its
+   32-D descriptor there, whatever the detector.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from skd_ros.detectors import available_detectors, make_detector
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet
+from skd_ros.nn.ops import voxel_downsample
+
+
+class ConfigError(ValueError):
+    """A pipeline parameter is missing, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every knob of the pipeline; ``validate()`` is the one place that checks them."""
+
+    detector: str = 'featnet'
+    num_keypoints: int = 512
+    score_threshold: float = 0.0  # absolute floor on the detector score
+    nms_radius: float = 0.5  # m; 0 disables NMS (detectors that use it)
+    voxel_size: float = 0.2  # m; 0 disables the voxel grid
+    min_range: float = 0.0  # m
+    max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
+    max_points: int = 32_768  # cap after voxelisation (a KITTI scan has ~32k voxels)
+    num_candidates: int = 8192  # points at which attention/saliency is evaluated
+    device: str = 'cpu'
+    featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
+    seed: int = 0
+
+    def validate(self) -> PipelineConfig:
+        """Raise ``ConfigError`` naming the field, its value and the allowed range."""
+        detectors = available_detectors()
+        if self.detector not in detectors:
+            _fail('detector', self.detector, f'one of {detectors}')
+        for name in ('num_keypoints', 'max_points', 'num_candidates'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                _fail(name, value, 'an integer >= 1')
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            _fail('seed', self.seed, 'an integer >= 0')
+        for name in ('score_threshold', 'nms_radius', 'voxel_size', 'min_range', 'max_range'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                _fail(name, value, 'a number')
+            if name != 'score_threshold' and not 0 <= value < float('inf'):
+                _fail(name, value, 'a finite number >= 0')
+        if not self.max_range > self.min_range:
+            _fail('max_range', self.max_range, f'> min_range ({self.min_range})')
+        if self.device != 'cpu' and not self.device.startswith('cuda'):
+            _fail('device', self.device, "'cpu', 'cuda' or 'cuda:N'")
+        if self.device.startswith('cuda') and not torch.cuda.is_available():
+            _fail('device', self.device, "'cpu' (CUDA is not available here)")
+        if self.featnet_weights is not None and not Path(self.featnet_weights).is_file():
+            _fail('featnet_weights', self.featnet_weights, 'an existing weights file or None')
+        return self
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> PipelineConfig:
+        """Build and validate from a YAML/ROS-parameter dict; unknown keys are an error.
+
+        An empty string for ``featnet_weights`` means the shipped weights (ROS parameters cannot
+        be None). Integers given for float fields are accepted.
+        """
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ConfigError(f'unknown pipeline parameter(s) {unknown}; known: {sorted(known)}')
+        values = dict(values)
+        if values.get('featnet_weights') == '':
+            values['featnet_weights'] = None
+        for name, value in values.items():
+            if (
+                known[name].type == 'float'
+                and isinstance(value, int)
+                and not isinstance(value, bool)
+            ):
+                values[name] = float(value)
+        return cls(**values).validate()
+
+
+@dataclass
+class Keypoints:
+    """Pipeline output for one scan.
+
+    ``xyz`` (K,3) float32: keypoint positions (voxel averages, where the descriptor was
+    computed); ``score`` (K,) float32, descending; ``descriptor`` (K,32) float32, L2-normalised;
+    ``index`` (K,) int64: the input row nearest each keypoint's voxel average;
+    ``timings_ms``: preprocess, detect, describe.
+    """
+
+    xyz: np.ndarray
+    score: np.ndarray
+    descriptor: np.ndarray
+    index: np.ndarray
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+class Pipeline:
+    """Load the 3DFeat-Net once, then turn point clouds into keypoints with descriptors."""
+
+    def __init__(self, config: PipelineConfig | None = None) -> None:
+        self.config = (config or PipelineConfig()).validate()
+        weights = self.config.featnet_weights or DEFAULT_WEIGHTS
+        self.model = FeatNet.load(weights, device=self.config.device)
+        self.detector = make_detector(self.config.detector, self.config)
+        self.descriptor_dim = self.model.config.descriptor_dim
+
+    def preprocess(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the cloud the detector sees (M,3) float32 and each point's input row (M,)."""
+        xyz = np.asarray(points)
+        if xyz.ndim != 2 or xyz.shape[1] < 3:
+            raise ValueError(f'points must be an (N, >=3) array, got shape {xyz.shape}')
+        xyz = xyz[:, :3].astype(np.float32, copy=False)
+        rows = np.flatnonzero(np.isfinite(xyz).all(axis=1))
+        distance = np.linalg.norm(xyz[rows], axis=1)
+        rows = rows[(distance >= self.config.min_range) & (distance <= self.config.max_range)]
+        cloud = np.ascontiguousarray(xyz[rows])
+        if len(rows) and self.config.voxel_size > 0:
+            cloud, representative = voxel_downsample(cloud, self.config.voxel_size)
+            rows = rows[representative]
+        if len(rows) > self.config.max_points:
+            rng = np.random.default_rng(self.config.seed)
+            keep = np.sort(rng.choice(len(rows), self.config.max_points, replace=False))
+            cloud, rows = cloud[keep], rows[keep]
+        return cloud.astype(np.float32, copy=False), rows.astype(np.int64)
+
+    def run(self, points: np.ndarray, num_keypoints: int | None = None) -> Keypoints:
+        """Detect and describe keypoints in ``points`` (N,>=3); ``num_keypoints`` overrides K."""
+        k = self.config.num_keypoints if num_keypoints is None else num_keypoints
+        start = time.perf_counter()
+        cloud, rows = self.preprocess(points)
+        tensor = torch.from_numpy(cloud).to(self.config.device)
+        timings = {'preprocess': _ms_since(start)}
+
+        start = time.perf_counter()
+        with torch.inference_mode():
+            selection = self.detector.select(tensor, self.model, k)
+        index = selection.index
+        timings['detect'] = _ms_since(start)
+
+        start = time.perf_counter()
+        descriptor = self._describe(tensor, tensor[index])
+        timings['describe'] = _ms_since(start)
+        index = index.cpu().numpy()
+        return Keypoints(
+            xyz=cloud[index],
+            score=selection.score.cpu().numpy().astype(np.float32),
+            descriptor=descriptor,
+            index=rows[index],
+            timings_ms=timings,
+        )
+
+    def describe_at(self, points: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """Descriptors (K,32) float32 at arbitrary positions ``xyz`` (K,3) of the cloud ``points``.
+
+        The cloud is preprocessed as in ``run``; orientation is regressed at each position.
+        For detectors that live outside the pipeline (e.g. Open3D ISS baselines).
+        """
+        cloud, _ = self.preprocess(points)
+        device = self.config.device
+        centers = torch.from_numpy(np.asarray(xyz, dtype=np.float32).reshape(-1, 3)).to(device)
+        return self._describe(torch.from_numpy(cloud).to(device), centers)
+
+    def _describe(self, cloud: torch.Tensor, centers: torch.Tensor) -> np.ndarray:
+        if centers.shape[0] == 0 or cloud.shape[0] == 0:
+            return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
+        with torch.inference_mode():
+            orientation = self.model.detect(cloud[None], centers[None])['orientation']
+            out = self.model.describe(cloud[None], centers[None], orientation)
+        return out['descriptor'][0].float().cpu().numpy()
+
+
+def _fail(name: str, value: Any, allowed: str) -> None:
+    raise ConfigError(f'PipelineConfig.{name}={value!r}: must be {allowed}')
+
+
+def _ms_since(start: float) -> float:
+    if torch.cuda.is_initialized():
+        torch.cuda.synchronize()  # honest stage timings on the GPU
+    return (time.perf_counter() - start) * 1e3
