@@ -1,0 +1,118 @@
+"""Ray casting a `SensorModel` in a `World` with Open3D's RaycastingScene (all rays at once).
+
+A scan is a structured array with fields x, y, z, intensity (float32), ring (uint16) and time
+(float32, seconds after the scan's stamp), in the sensor frame at the stamp's pose, ordered
+ring by ring from the top beam down and, within a ring, by firing time, as KITTI stores scans.
+With motion distortion each column is cast from the pose at its own firing time and reported in
+that pose's frame, as a real spinning sensor does (points are not de-skewed).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from skd_ros.sim.mesh import Mesh
+from skd_ros.sim.sensor import SensorModel, directions
+
+POINT_DTYPE = np.dtype(
+    [
+        ('x', np.float32),
+        ('y', np.float32),
+        ('z', np.float32),
+        ('intensity', np.float32),
+        ('ring', np.uint16),
+        ('time', np.float32),
+    ]
+)
+
+
+@dataclass(frozen=True)
+class SimulatedScan:
+    """Points (structured, POINT_DTYPE) and the semantic label (uint8) of each point's surface."""
+
+    points: np.ndarray
+    labels: np.ndarray
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(N, 3) float32 coordinates."""
+        return np.stack([self.points['x'], self.points['y'], self.points['z']], axis=1)
+
+
+class LidarSimulator:
+    """Casts one sensor's rays into one mesh."""
+
+    def __init__(self, mesh: Mesh, sensor: SensorModel) -> None:
+        self.mesh = mesh
+        self.sensor = sensor
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+            o3d.core.Tensor(mesh.triangles.astype(np.uint32)),
+        )
+        elevation, azimuth, self._time = sensor.ray_grid()
+        # Rows are rings from the top beam down (KITTI's order), columns are firing order.
+        self._elevation = elevation[::-1]
+        self._ring = np.arange(sensor.n_beams, dtype=np.uint16)[::-1]
+        self._azimuth = azimuth
+        self._nominal = directions(self._elevation[:, None], azimuth[None, :])  # (B, A, 3)
+
+    def scan(
+        self, pose: np.ndarray, rng: np.random.Generator, pose_end: np.ndarray | None = None
+    ) -> SimulatedScan:
+        """Simulate one revolution starting at T_world_sensor `pose`.
+
+        pose_end: T_world_sensor one revolution later; when given, each column is cast from the
+        pose interpolated at its firing time (motion distortion). rng draws all the noise.
+        """
+        s = self.sensor
+        b, a = s.n_beams, s.n_azimuth
+        if s.angle_noise_deg > 0.0:
+            sigma = np.radians(s.angle_noise_deg)
+            cast = directions(
+                self._elevation[:, None] + rng.normal(0.0, sigma, (b, a)),
+                self._azimuth[None, :] + rng.normal(0.0, sigma, (b, a)),
+            )
+        else:
+            cast = self._nominal
+        rot, origin = _column_poses(pose, pose_end, a)  # (A, 3, 3), (A, 3)
+        world_dirs = np.einsum('aij,baj->bai', rot, cast)
+        rays = np.concatenate([np.broadcast_to(origin, (b, a, 3)), world_dirs], axis=-1)
+        hit = self._scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6).astype(np.float32)))
+        rng_m = hit['t_hit'].numpy().astype(np.float64)
+        prim = hit['primitive_ids'].numpy()
+        normal = hit['primitive_normals'].numpy().astype(np.float64)
+        if s.range_noise_m > 0.0:
+            rng_m = rng_m + rng.normal(0.0, s.range_noise_m, rng_m.shape)
+        keep = np.isfinite(rng_m) & (rng_m >= s.min_range_m) & (rng_m <= s.max_range_m)
+        if s.dropout > 0.0:
+            keep &= rng.random(rng_m.shape) >= s.dropout
+        cos = np.abs((normal * world_dirs.reshape(-1, 3)).sum(-1))
+        intensity = self.mesh.albedo[np.where(keep, prim, 0)] * cos
+        if s.intensity_noise > 0.0:
+            intensity = intensity + rng.normal(0.0, s.intensity_noise, intensity.shape)
+        intensity = np.round(np.clip(intensity, 0.0, 1.0), 2)  # KITTI stores 0.01 steps
+        xyz = np.where(keep, rng_m, 0.0)[:, None] * self._nominal.reshape(-1, 3)
+        points = np.empty(int(keep.sum()), dtype=POINT_DTYPE)
+        points['x'], points['y'], points['z'] = xyz[keep].T
+        points['intensity'] = intensity[keep]
+        points['ring'] = np.repeat(self._ring, a)[keep]
+        points['time'] = np.tile(self._time, b)[keep]
+        return SimulatedScan(points=points, labels=self.mesh.labels[prim[keep]])
+
+
+def _column_poses(pose: np.ndarray, pose_end: np.ndarray | None, n: int):
+    """Rotation (n, 3, 3) and origin (n, 3) of each column: fixed, or interpolated in time."""
+    if pose_end is None:
+        return np.broadcast_to(pose[:3, :3], (n, 3, 3)), np.broadcast_to(pose[:3, 3], (n, 3))
+    f = np.arange(n) / n
+    rel = pose[:3, :3].T @ pose_end[:3, :3]
+    angle = np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    axis = axis / np.linalg.norm(axis) if angle > 1e-12 else np.array([0.0, 0.0, 1.0])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    th = (f * angle)[:, None, None]
+    step = np.eye(3) + np.sin(th) * k + (1.0 - np.cos(th)) * (k @ k)  # Rodrigues
+    origin = pose[:3, 3] + f[:, None] * (pose_end[:3, 3] - pose[:3, 3])
+    return pose[:3, :3] @ step, origin

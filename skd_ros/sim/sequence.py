@@ -1,0 +1,71 @@
+"""A simulated drive: scans at the sensor rate along a random route, with exact poses.
+
+Poses are T_world_sensor with the world frame equal to the first scan's sensor frame (as KITTI
+poses start at the identity); `Frame.pose` is exactly the pose every ray of that scan (or, with
+motion distortion, its first column) was cast from. Scan k is stamped k / rate seconds after
+the start; all randomness of scan k comes from the generator seeded by (seed, k), so scans do
+not depend on each other.
+"""
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from skd_ros.sim.config import SequenceConfig, WorldConfig
+from skd_ros.sim.lidar import LidarSimulator, SimulatedScan
+from skd_ros.sim.sensor import SensorModel, sensor_model
+from skd_ros.sim.trajectory import Trajectory, make_trajectory
+from skd_ros.sim.world import World, make_world
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One scan of a sequence: index, time (s since the first scan), pose (4x4), the scan."""
+
+    index: int
+    time_s: float
+    pose: np.ndarray
+    scan: SimulatedScan
+
+
+class Sequence:
+    """World, sensor and trajectory of a `SequenceConfig`; iterate to simulate its frames."""
+
+    def __init__(self, config: SequenceConfig) -> None:
+        self.config = config
+        sensor = sensor_model(config.sensor)
+        if config.azimuth_steps is not None:
+            sensor = sensor.with_azimuth_steps(config.azimuth_steps)
+        self.sensor: SensorModel = sensor if config.noise else sensor.noise_free()
+        self.world: World = make_world(WorldConfig(config.world, config.seed))
+        period = 1.0 / self.sensor.rate_hz
+        self.trajectory: Trajectory = make_trajectory(
+            self.world, np.random.default_rng([config.seed, 0x7A]), (config.n_scans + 1) * period,
+            self.sensor.mount_height_m,
+        )  # fmt: skip
+        self.times = np.arange(config.n_scans) * period
+        world_poses = self.trajectory.pose_at(self.times)
+        self._origin = np.linalg.inv(world_poses[0])
+        self.poses = self._origin @ world_poses  # (N, 4, 4), poses[0] == identity
+        self.simulator = LidarSimulator(self.world.mesh, self.sensor)
+
+    def __len__(self) -> int:
+        return self.config.n_scans
+
+    def frame(self, index: int) -> Frame:
+        """Simulate scan `index` (0 <= index < len)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f'scan index {index} out of range (0..{len(self) - 1})')
+        t = self.times[index]
+        pose = self.trajectory.pose_at(t)
+        pose_end = None
+        if self.config.motion_distortion:
+            pose_end = self.trajectory.pose_at(t + 1.0 / self.sensor.rate_hz)
+        rng = np.random.default_rng([self.config.seed, index])
+        scan = self.simulator.scan(pose, rng, pose_end)
+        return Frame(index, float(t), self.poses[index], scan)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index in range(len(self)):
+            yield self.frame(index)
