@@ -13,7 +13,7 @@ if TYPE_CHECKING:
 
 
 class Selection(NamedTuple):
-    """Chosen keypoints, ``index`` (K,) int64 into the cloud, ``score`` (K,) float32."""
+    """Chosen keypoints, best first: ``index`` (K,) int64 into the cloud, ``score`` (K,)."""
 
     index: torch.Tensor
     score: torch.Tensor
