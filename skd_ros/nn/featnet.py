@@ -1,0 +1,199 @@
+"""3DFeat-Net (Yew & Lee, ECCV 2018) in pure PyTorch: detection and description branches.
+
+Layers are channels-last ``Linear`` over the last dimension (faster than 1x1 ``Conv2d`` on CPU);
+in eval mode each Linear+BatchNorm pair runs as one folded Linear. Orientation convention: the
+regressed unit vector (cos t, sin t) is a direction in the input frame, and the description
+branch rotates each neighbourhood by -t about z, so that rotating the cloud by a yaw and the
+orientation with it leaves the descriptor unchanged (the reference writes the rotation by +t;
+the sign only flips what the detector learns).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import nn
+
+from skd_ros.nn.ops import ball_query, group
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'featnet.pt'
+
+
+class WeightsError(ValueError):
+    """A weights file is missing, unreadable or does not fit the model."""
+
+
+@dataclass(frozen=True)
+class FeatNetConfig:
+    """Architecture of 3DFeat-Net (METHOD.md); defaults are the paper's."""
+
+    radius: float = 2.0
+    num_samples: int = 64
+    descriptor_dim: int = 32
+    detect_mlp1: tuple[int, ...] = (64, 128, 256)
+    detect_mlp2: tuple[int, ...] = (128, 64)
+    describe_mlp1: tuple[int, ...] = (32, 64)
+    describe_mlp2: tuple[int, ...] = (128,)
+    bn_momentum: float = 0.1
+    chunk_centers: int = 2048  # centres per chunk in detect(), bounds memory at inference
+
+    def __post_init__(self) -> None:
+        if self.radius <= 0 or self.num_samples < 1 or self.descriptor_dim < 1:
+            raise ValueError(
+                f'FeatNetConfig: radius, num_samples, descriptor_dim must be > 0: {self}'
+            )
+        if self.chunk_centers < 1:
+            raise ValueError(f'FeatNetConfig.chunk_centers must be >= 1, got {self.chunk_centers}')
+
+
+class LinearBN(nn.Module):
+    """Linear (no bias) + BatchNorm over the last dim, optional ReLU; BN folded in eval mode."""
+
+    def __init__(self, c_in: int, c_out: int, relu: bool = True, momentum: float = 0.1):
+        super().__init__()
+        self.linear = nn.Linear(c_in, c_out, bias=False)
+        self.bn = nn.BatchNorm1d(c_out, momentum=momentum)
+        self.relu = relu
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply to the last dim of ``x`` (..., c_in) -> (..., c_out)."""
+        if self.training:
+            y = self.bn(self.linear(x).reshape(-1, self.linear.out_features)).reshape(
+                *x.shape[:-1], -1
+            )
+        else:
+            scale = self.bn.weight * torch.rsqrt(self.bn.running_var + self.bn.eps)
+            bias = self.bn.bias - self.bn.running_mean * scale
+            y = F.linear(x, self.linear.weight * scale.unsqueeze(1), bias)
+        return F.relu(y) if self.relu else y
+
+
+def _mlp(channels: list[int], momentum: float) -> nn.Sequential:
+    pairs = zip(channels[:-1], channels[1:], strict=True)
+    return nn.Sequential(*[LinearBN(a, b, momentum=momentum) for a, b in pairs])
+
+
+class FeatNet(nn.Module):
+    """3DFeat-Net: ``detect`` (attention, orientation) and ``describe`` (32-D descriptors)."""
+
+    def __init__(self, config: FeatNetConfig | None = None):
+        super().__init__()
+        self.config = config or FeatNetConfig()
+        c, mom = self.config, self.config.bn_momentum
+        self.det_mlp1 = _mlp([3, *c.detect_mlp1], mom)
+        self.det_mlp2 = _mlp([c.detect_mlp1[-1], *c.detect_mlp2], mom)
+        self.attention_head = nn.Linear(c.detect_mlp2[-1], 1)
+        self.orientation_head = nn.Linear(c.detect_mlp2[-1], 2)
+        self.desc_mlp1 = _mlp([3, *c.describe_mlp1], mom)
+        self.desc_mlp2 = _mlp([2 * c.describe_mlp1[-1], *c.describe_mlp2], mom)
+        self.desc_out = LinearBN(c.describe_mlp2[-1], c.descriptor_dim, relu=False, momentum=mom)
+
+    # -- grouping ---------------------------------------------------------------------------
+    def neighbourhoods(self, points: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+        """Offsets (B,M,S,3) of each centre's ball-query neighbours, divided by the radius."""
+        idx = ball_query(points, centers, self.config.radius, self.config.num_samples)
+        return (group(points, idx) - centers.unsqueeze(2)) / self.config.radius
+
+    # -- detection branch -------------------------------------------------------------------
+    def detect(self, points: torch.Tensor, centers: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Attention (B,M) > 0 and orientation (B,M,2) unit vectors at ``centers``."""
+        step = self.config.chunk_centers
+        parts = [
+            self._detect_chunk(points, centers[:, s : s + step])
+            for s in range(0, centers.shape[1], step)
+        ]
+        return {
+            'attention': torch.cat([p[0] for p in parts], dim=1),
+            'orientation': torch.cat([p[1] for p in parts], dim=1),
+        }
+
+    def _detect_chunk(self, points: torch.Tensor, centers: torch.Tensor):
+        x = self.det_mlp1(self.neighbourhoods(points, centers)).amax(dim=2)
+        x = self.det_mlp2(x)
+        attention = F.softplus(self.attention_head(x).squeeze(-1))
+        orientation = F.normalize(self.orientation_head(x), dim=-1, eps=1e-8)
+        return attention, orientation
+
+    # -- description branch -----------------------------------------------------------------
+    def describe(
+        self,
+        points: torch.Tensor,
+        centers: torch.Tensor,
+        orientation: torch.Tensor | None = None,
+        return_activations: bool = False,
+    ) -> dict:
+        """Describe ``centers``: L2-normalised descriptors (B,M,D).
+
+        ``orientation`` (B,M,2) or None (no rotation). With ``return_activations`` also the
+        four layers' outputs:
+        [(B,M,S,32), (B,M,S,64), (B,M,S,128) before the max, (B,M,D) before normalising].
+        """
+        x = self.neighbourhoods(points, centers)
+        if orientation is not None:
+            cos, sin = orientation[..., :1].unsqueeze(2), orientation[..., 1:].unsqueeze(2)
+            x = torch.cat(
+                [
+                    cos * x[..., :1] + sin * x[..., 1:2],
+                    -sin * x[..., :1] + cos * x[..., 1:2],
+                    x[..., 2:],
+                ],
+                dim=-1,
+            )
+        acts = []
+        for layer in self.desc_mlp1:
+            x = layer(x)
+            acts.append(x)
+        pooled = x.amax(dim=2, keepdim=True).expand_as(x)
+        x = torch.cat([x, pooled], dim=-1)
+        for layer in self.desc_mlp2:
+            x = layer(x)
+            acts.append(x)
+        x = self.desc_out(x.amax(dim=2))
+        acts.append(x)
+        out = {'descriptor': F.normalize(x, dim=-1, eps=1e-8)}
+        if return_activations:
+            out['activations'] = acts
+        return out
+
+    def forward(self, points: torch.Tensor, centers: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Detect at ``centers``, then describe there with the regressed orientation."""
+        det = self.detect(points, centers)
+        desc = self.describe(points, centers, det['orientation'])
+        return {**det, 'descriptor': desc['descriptor']}
+
+    # -- weights ----------------------------------------------------------------------------
+    def save(self, path: str | Path, **metadata) -> None:
+        """Write config, fp32 state dict and ``metadata`` (steps, seed, ...) to ``path``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {
+            k: v.detach().float().cpu() if v.is_floating_point() else v.cpu()
+            for k, v in self.state_dict().items()
+        }
+        torch.save(
+            {'config': asdict(self.config), 'state_dict': state, 'metadata': metadata}, path
+        )
+
+    @classmethod
+    def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = 'cpu') -> FeatNet:
+        """Load weights written by ``save`` -> model in eval mode on ``device``."""
+        path = Path(path)
+        if not path.is_file():
+            raise WeightsError(f'{path}: weights file not found')
+        try:
+            blob = torch.load(path, map_location='cpu', weights_only=True)
+            names = {f.name for f in fields(FeatNetConfig)}
+            cfg = {
+                k: tuple(v) if isinstance(v, list) else v
+                for k, v in blob['config'].items()
+                if k in names
+            }
+            model = cls(FeatNetConfig(**cfg))
+            model.load_state_dict(blob['state_dict'])
+        except Exception as exc:  # any unpickling/shape/key problem is a bad weights file
+            raise WeightsError(f'{path}: not a valid FeatNet weights file ({exc})') from exc
+        model.metadata = blob.get('metadata', {})
+        return model.to(device).eval()

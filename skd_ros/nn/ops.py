@@ -1,0 +1,223 @@
+"""Point-cloud ops for 3DFeat-Net and SKD: ball query, kNN, FPS, radius NMS, voxel grid.
+
+Pure torch (CPU and CUDA), vectorised and chunked; on CPU the neighbour searches use Open3D's
+KD-tree (``open3d.core.nns``) because it is ~15x faster than a dense ``cdist`` there.
+
+Ball-query semantics (a deliberate choice): the reference takes the *first* ``num_samples`` points
+found inside the ball, so its result depends on the input order. We take the first found in a
+fixed pseudo-random order of the points that depends only on their coordinates (a hash of the
+1 mm-quantised xyz), i.e. a uniform random subset of the ball that is the same whatever order the
+cloud comes in. A random subset (not the nearest ``num_samples``) keeps the neighbourhood's
+spatial extent at the full radius whatever the point density, so a descriptor trained on sparse
+crops still sees 2 m neighbourhoods on a dense 0.2 m voxel grid. Padding follows the reference:
+fewer than ``num_samples`` found -> repeat the first found; none found -> the nearest point.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import torch
+
+_CDIST_CHUNK_ELEMENTS = 1 << 24  # distance-matrix entries per chunk on the dense path
+
+
+def group(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather ``points`` (B,N,C) at ``idx`` (B,M,S) -> (B,M,S,C); differentiable in ``points``."""
+    b, m, s = idx.shape
+    flat = idx.reshape(b, m * s, 1).expand(-1, -1, points.shape[-1])
+    return torch.gather(points, 1, flat).reshape(b, m, s, points.shape[-1])
+
+
+def _order_rank(points: torch.Tensor) -> torch.Tensor:
+    """Rank (N,) of every point in a pseudo-random order defined by its coordinates alone."""
+    q = torch.round(points.detach().double() * 1000.0).long()
+    h = q[:, 0] * 73856093 ^ q[:, 1] * 19349663 ^ q[:, 2] * 83492791
+    h = (h ^ (h >> 17)) * 0x2545F491
+    h = (h ^ (h >> 13)) & 0x7FFFFFFF
+    key = h * (1 << 31) + torch.arange(points.shape[0], device=points.device)
+    rank = torch.empty_like(key)
+    rank[torch.argsort(key)] = torch.arange(points.shape[0], device=points.device)
+    return rank
+
+
+_BACKENDS = ('auto', 'open3d', 'torch')
+
+
+def _use_open3d(backend: str, *tensors: torch.Tensor) -> bool:
+    """'auto': Open3D's KD-tree on CPU, dense chunked ``cdist`` elsewhere."""
+    if backend not in _BACKENDS:
+        raise ValueError(f'backend must be one of {_BACKENDS}, got {backend!r}')
+    on_cpu = all(t.device.type == 'cpu' for t in tensors)
+    if backend == 'open3d' and not on_cpu:
+        raise ValueError('backend open3d needs CPU tensors')
+    return backend == 'open3d' or (backend == 'auto' and on_cpu)
+
+
+def _o3d(x: torch.Tensor) -> o3d.core.Tensor:
+    return o3d.core.Tensor(x.detach().contiguous().float().numpy())
+
+
+def _knn_single(points, queries, k: int, backend: str = 'auto') -> torch.Tensor:
+    """Return the indices (M,k) of the k nearest points, sorted by distance."""
+    if _use_open3d(backend, points, queries):
+        nns = o3d.core.nns.NearestNeighborSearch(_o3d(points))
+        nns.knn_index()
+        idx, _ = nns.knn_search(_o3d(queries), k)
+        return torch.from_numpy(idx.numpy().astype(np.int64))
+    chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, points.shape[0]))
+    out = [
+        torch.cdist(queries[s : s + chunk], points).topk(k, largest=False).indices
+        for s in range(0, queries.shape[0], chunk)
+    ]
+    return torch.cat(out)
+
+
+def knn(
+    points: torch.Tensor, queries: torch.Tensor, k: int, backend: str = 'auto'
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """K nearest ``points`` (B,N,3) of each query (B,M,3) -> (dist (B,M,k), idx (B,M,k)).
+
+    ``dist`` is Euclidean, ascending, and differentiable in both inputs.
+    """
+    if k > points.shape[1]:
+        raise ValueError(f'knn: k={k} exceeds the number of points {points.shape[1]}')
+    with torch.no_grad():
+        idx = torch.stack(
+            [_knn_single(p, q, k, backend) for p, q in zip(points, queries, strict=True)]
+        )
+    idx = idx.to(points.device)
+    dist = (group(points, idx) - queries.unsqueeze(2)).norm(dim=-1)
+    return dist, idx
+
+
+def _ball_single(points, centers, radius: float, s: int, backend: str) -> torch.Tensor:
+    """First ``s`` in-ball points per centre in rank order, padded; returns idx (M,s)."""
+    n, m = points.shape[0], centers.shape[0]
+    rank = _order_rank(points)
+    if _use_open3d(backend, points, centers):
+        nns = o3d.core.nns.NearestNeighborSearch(_o3d(points))
+        nns.fixed_radius_index(radius)
+        found, _, splits = nns.fixed_radius_search(_o3d(centers), radius, sort=False)
+        found = torch.from_numpy(found.numpy().astype(np.int64))
+        splits = torch.from_numpy(splits.numpy().astype(np.int64))
+        counts = splits[1:] - splits[:-1]
+        seg = torch.repeat_interleave(torch.arange(m), counts)
+        order = torch.argsort(seg * n + rank[found])
+        pos = torch.arange(found.shape[0]) - splits[:-1][seg]
+        take = pos < s
+        idx = torch.full((m, s), -1, dtype=torch.int64)
+        idx[seg[take], pos[take]] = found[order][take]
+    else:
+        chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, n))
+        parts = []
+        for start in range(0, m, chunk):
+            d = torch.cdist(centers[start : start + chunk], points)
+            key = torch.where(d <= radius, rank.to(d.dtype), torch.inf)
+            val, pos = key.topk(min(s, n), largest=False)
+            parts.append(torch.where(torch.isfinite(val), pos, -1))
+        idx = torch.cat(parts)
+        if idx.shape[1] < s:
+            idx = torch.cat([idx, idx.new_full((m, s - idx.shape[1]), -1)], dim=1)
+        counts = (idx >= 0).sum(dim=1)
+    empty = counts == 0
+    if empty.any():
+        idx[empty, 0] = _knn_single(points, centers[empty], 1, backend)[:, 0].to(idx.device)
+    return torch.where(idx >= 0, idx, idx[:, :1])
+
+
+def ball_query(
+    points: torch.Tensor,
+    centers: torch.Tensor,
+    radius: float,
+    num_samples: int,
+    backend: str = 'auto',
+) -> torch.Tensor:
+    """Return indices (B,M,S) int64 of up to ``num_samples`` points within ``radius``.
+
+    Semantics and padding: see the module docstring; both backends give the same result.
+    Not differentiable (indices).
+    """
+    if radius <= 0 or num_samples < 1:
+        raise ValueError(f'ball_query: radius={radius} and num_samples={num_samples} must be > 0')
+    with torch.no_grad():
+        idx = [
+            _ball_single(p, c, radius, num_samples, backend)
+            for p, c in zip(points, centers, strict=True)
+        ]
+    return torch.stack(idx).to(points.device)
+
+
+def farthest_point_sampling(points: torch.Tensor, m: int) -> torch.Tensor:
+    """Return indices (B,m) chosen by farthest-point sampling.
+
+    It starts from the point farthest from the centroid, so the result does not depend on the
+    input order.
+    """
+    b, n, _ = points.shape
+    if m > n:
+        raise ValueError(f'farthest_point_sampling: m={m} exceeds the number of points {n}')
+    p = points.detach()
+    idx = torch.empty(b, m, dtype=torch.int64, device=p.device)
+    rows = torch.arange(b, device=p.device)
+    cur = (p - p.mean(dim=1, keepdim=True)).square().sum(-1).argmax(dim=1)
+    best = torch.full((b, n), torch.inf, device=p.device, dtype=p.dtype)
+    for i in range(m):
+        idx[:, i] = cur
+        best = torch.minimum(best, (p - p[rows, cur].unsqueeze(1)).square().sum(-1))
+        cur = best.argmax(dim=1)
+    return idx
+
+
+def radius_nms(
+    xyz: torch.Tensor, score: torch.Tensor, radius: float, max_neighbors: int = 50
+) -> torch.Tensor:
+    """Keep local score maxima (3DFeat-Net's NMS).
+
+    A point is kept when no point among its ``max_neighbors`` nearest neighbours within
+    ``radius`` scores higher (ties go to the lower index).
+
+    Returns the kept indices (K,) sorted by score, descending.
+    """
+    n = xyz.shape[0]
+    k = min(max_neighbors, n)
+    dist, idx = knn(xyz.detach().unsqueeze(0), xyz.detach().unsqueeze(0), k)
+    dist, idx = dist[0], idx[0]
+    s = score.detach()
+    sn = s[idx]
+    own = torch.arange(n, device=xyz.device).unsqueeze(1)
+    beats = (s.unsqueeze(1) > sn) | ((s.unsqueeze(1) == sn) & (own <= idx))
+    keep = torch.nonzero((beats | (dist > radius)).all(dim=1)).squeeze(1)
+    return keep[torch.argsort(s[keep], descending=True, stable=True)]
+
+
+def voxel_downsample(points, voxel: float):
+    """Grid-average ``points`` (N,3), numpy or tensor, on a ``voxel`` grid.
+
+    This is 3DFeat-Net's test preprocessing. Returns (averaged points (V,3), index (V,) of the
+    input point nearest each average), so callers can map results back to the input.
+
+    Output keeps the input type; voxels come in lexicographic order of their grid cell.
+    """
+    if voxel <= 0:
+        raise ValueError(f'voxel_downsample: voxel={voxel} must be > 0')
+    is_numpy = isinstance(points, np.ndarray)
+    p = torch.from_numpy(np.ascontiguousarray(points)) if is_numpy else points
+    cell = torch.floor(p.detach().double() / voxel).long()
+    cell = cell - cell.min(dim=0).values
+    ext = cell.max(dim=0).values + 1
+    key = (cell[:, 0] * ext[1] + cell[:, 1]) * ext[2] + cell[:, 2]  # 1-D key: fast unique
+    _, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    v = counts.shape[0]
+    sums = torch.zeros(v, 3, dtype=torch.float64, device=p.device)
+    sums.index_add_(0, inverse, p.detach().double())
+    mean = sums / counts.unsqueeze(1)
+    d = (p.detach().double() - mean[inverse]).square().sum(1)
+    dmin = torch.full((v,), torch.inf, dtype=torch.float64, device=p.device)
+    dmin = dmin.scatter_reduce(0, inverse, d, reduce='amin')
+    ids = torch.arange(p.shape[0], device=p.device)
+    cand = torch.where(d == dmin[inverse], ids, p.shape[0])
+    rep = torch.full((v,), p.shape[0], dtype=torch.int64, device=p.device)
+    rep = rep.scatter_reduce(0, inverse, cand, reduce='amin')
+    mean = mean.to(p.dtype)
+    return (mean.numpy(), rep.numpy()) if is_numpy else (mean, rep)
