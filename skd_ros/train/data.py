@@ -1,0 +1,165 @@
+"""Training triplets for 3DFeat-Net: (anchor, positive, negative) clouds with known poses.
+
+Self-supervised from ``real_scans/``: the positive is the anchor scan rigidly moved (translation
+<= ``max_shift_m`` horizontally, so positives are <= 5 m apart), voxelised on a shifted grid,
+randomly subsampled and jittered; the negative is a different scan (different places, > 50 m
+apart by construction). Frames that are not sensor-centred (manifest ``note``) need no special
+care: the crop is a horizontal disc about the origin, and the network sees only offsets.
+
+Every cloud is returned as ``support`` (``support_points`` points of the 0.2 m voxel crop, the
+neighbourhoods are drawn from it, as dense as the test data) and ``centers`` (``num_clusters``
+points by farthest-point sampling of a ``sample_points`` subset, METHOD.md's 4096 / 512).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from skd_ros.nn.ops import farthest_point_sampling, voxel_downsample
+
+
+class DataError(ValueError):
+    """Training data is missing or malformed."""
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """How training clouds are cut, moved and noised (METHOD.md's protocol by default)."""
+
+    crop_radius_m: float = 20.0
+    voxel_m: float = 0.2
+    support_points: int = 16384
+    sample_points: int = 4096
+    num_clusters: int = 512
+    max_shift_m: float = 3.0
+    keep_fraction: float = 0.8
+    jitter_sigma: float = 0.01
+    jitter_clip: float = 0.05
+    shift_m: float = 0.1
+    rot_sigma: float = 0.06
+    rot_clip: float = 0.18
+    random_yaw: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0 < self.keep_fraction <= 1:
+            raise ValueError(
+                f'PairConfig.keep_fraction must be in (0, 1], got {self.keep_fraction}'
+            )
+        if not self.num_clusters <= self.sample_points <= self.support_points:
+            raise ValueError(
+                'PairConfig: need num_clusters <= sample_points <= support_points, got '
+                f'{self.num_clusters}, {self.sample_points}, {self.support_points}'
+            )
+        if self.max_shift_m > 5.0:
+            raise ValueError(
+                f'PairConfig.max_shift_m={self.max_shift_m}: positives must be <= 5 m'
+            )
+
+
+def load_real_scans(root: Path, exclude: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Read ``root/manifest.tsv`` and the float32 N x 4 scans it names -> name: xyz (N,3)."""
+    manifest = Path(root) / 'manifest.tsv'
+    if not manifest.is_file():
+        raise DataError(f'{manifest}: manifest not found')
+    with manifest.open() as f:
+        names = [row['name'] for row in csv.DictReader(f, delimiter='\t')]
+    scans = {}
+    for name in names:
+        if name in exclude:
+            continue
+        path = Path(root) / f'{name}.bin'
+        raw = np.fromfile(path, dtype=np.float32)
+        if raw.size == 0 or raw.size % 4:
+            raise DataError(f'{path}: expected float32 N x 4, got {raw.size} values')
+        scans[name] = raw.reshape(-1, 4)[:, :3].copy()
+    if len(scans) < 2:
+        raise DataError(f'{manifest}: need at least 2 scans (negatives), found {len(scans)}')
+    return scans
+
+
+def _rotation(angles: np.ndarray) -> np.ndarray:
+    """ZYX rotation matrix from (roll, pitch, yaw)."""
+    r, p, y = angles
+    cx, sx, cy, sy, cz, sz = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    return rz @ ry @ rx
+
+
+class TripletSampler:
+    """Draws (anchor, positive, negative) triplets from real scans; reproducible per seed."""
+
+    def __init__(self, scans: dict[str, np.ndarray], config: PairConfig, seed: int):
+        self.names = sorted(scans)
+        self.scans = scans
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+
+    def _small_rotation(self) -> np.ndarray:
+        c = self.config
+        angles = np.clip(self.rng.normal(0, c.rot_sigma, 3), -c.rot_clip, c.rot_clip)
+        if c.random_yaw:
+            angles[2] = self.rng.uniform(0, 2 * np.pi)
+        return _rotation(angles)
+
+    def _cloud(self, xyz: np.ndarray, keep: float) -> np.ndarray:
+        """Voxelise on a randomly shifted grid, subsample, crop to a disc, jitter."""
+        c = self.config
+        near = xyz[np.hypot(xyz[:, 0], xyz[:, 1]) <= c.crop_radius_m]
+        offset = self.rng.uniform(0, c.voxel_m, 3)
+        vox, _ = voxel_downsample((near + offset).astype(np.float32), c.voxel_m)
+        vox = vox - offset
+        if keep < 1:
+            vox = vox[self.rng.random(len(vox)) < keep]
+        noise = np.clip(
+            self.rng.normal(0, c.jitter_sigma, vox.shape), -c.jitter_clip, c.jitter_clip
+        )
+        return (vox + noise).astype(np.float32)
+
+    def _finish(self, cloud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """-> support (support_points, 3), centres (num_clusters, 3)."""
+        c = self.config
+        if len(cloud) < c.sample_points:
+            raise DataError(f'cloud has {len(cloud)} points after cropping, < {c.sample_points}')
+        pick = self.rng.choice(len(cloud), c.support_points, replace=len(cloud) < c.support_points)
+        support = cloud[pick]
+        sample = torch.from_numpy(cloud[self.rng.choice(len(cloud), c.sample_points, False)])
+        fps = farthest_point_sampling(sample.unsqueeze(0), c.num_clusters)[0]
+        return support, sample[fps].numpy()
+
+    def _pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Draw a random augmentation pose: rotation and a +-shift_m shift."""
+        shift = self.rng.uniform(-self.config.shift_m, self.config.shift_m, 3)
+        return self._small_rotation(), shift
+
+    def sample(self) -> dict[str, np.ndarray]:
+        """One triplet: support/centres of anchor, positive, negative, and T_positive_anchor."""
+        c = self.config
+        a, n = self.rng.choice(len(self.names), 2, replace=False)
+        scan = self.scans[self.names[a]]
+        ang, dist = self.rng.uniform(0, 2 * np.pi), c.max_shift_m * np.sqrt(self.rng.random())
+        centre = np.array([dist * np.cos(ang), dist * np.sin(ang), 0.0])
+        (rot_a, s_a), (rot_p, s_p), (rot_n, s_n) = self._pose(), self._pose(), self._pose()
+        # x_a = R_a x + s_a, x_p = R_p (x - centre) + s_p  =>  x_p = R x_a + t
+        anchor = self._cloud(scan @ rot_a.T + s_a, 1.0)
+        positive = self._cloud((scan - centre) @ rot_p.T + s_p, c.keep_fraction)
+        negative = self._cloud(self.scans[self.names[n]] @ rot_n.T + s_n, 1.0)
+        r = rot_p @ rot_a.T
+        t = s_p - rot_p @ centre - r @ s_a
+        out = {}
+        for key, cloud in (('anchor', anchor), ('positive', positive), ('negative', negative)):
+            out[f'{key}_support'], out[f'{key}_centers'] = self._finish(cloud)
+        out['R'] = r.astype(np.float32)
+        out['t'] = t.astype(np.float32)
+        return out
+
+    def batch(self, size: int) -> dict[str, torch.Tensor]:
+        """``size`` triplets stacked into tensors (B, ...)."""
+        items = [self.sample() for _ in range(size)]
+        return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}

@@ -1,0 +1,271 @@
+"""Training loop of 3DFeat-Net (``skd_train featnet``): two stages, checkpoints, DDP.
+
+Stage 1 (``stage1_steps``): descriptor only, no attention, no orientation, small rotations.
+Stage 2: the detector is re-initialised and trained jointly (attention weights the triplet
+loss, regressed orientation rotates the neighbourhoods), with random yaw in [0, 2 pi).
+The positive cloud's keypoints are the anchor keypoints warped by the known pose; with
+``corr_weight`` > 0 a symmetric InfoNCE term over those exact correspondences is added.
+Rank 0 writes ``<out>/checkpoint.pt`` (resumable), ``<out>/featnet.pt`` (weights only),
+``<out>/log.jsonl`` (one line per step, plus validation lines) and ``<out>/config.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from skd_ros.nn.featnet import FeatNet, FeatNetConfig
+from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans
+from skd_ros.train.losses import correspondence_nce, weighted_triplet_loss
+
+HOLDOUT_SCANS = ('kitti_object_testing_000005', 'nuscenes_n015-2018-07-24-11-22-45+0800')
+
+
+class TrainError(ValueError):
+    """A training configuration or checkpoint is invalid."""
+
+
+@dataclass(frozen=True)
+class FeatNetTrainConfig:
+    """Everything one ``skd_train featnet`` run depends on."""
+
+    data_root: str = '../shared/data/real_scans'
+    holdout: tuple[str, ...] = HOLDOUT_SCANS
+    out: str = ''  # '' -> runs/featnet/<timestamp>
+    seed: int = 0
+    device: str = 'cpu'
+    threads: int = 2
+    batch_size: int = 2
+    lr: float = 1e-3
+    stage1_steps: int = 150
+    max_steps: int = 100000
+    max_minutes: float = 35.0
+    checkpoint_minutes: float = 3.0
+    val_every: int = 50
+    val_triplets: int = 8
+    margin: float = 0.2
+    corr_weight: float = 0.0
+    temperature: float = 0.1
+    pair: PairConfig = field(default_factory=PairConfig)
+    model: FeatNetConfig = field(default_factory=FeatNetConfig)
+
+    def __post_init__(self) -> None:
+        if self.device not in ('cpu', 'cuda'):
+            raise TrainError(f'device must be cpu or cuda, got {self.device!r}')
+        for name in ('batch_size', 'max_steps', 'threads', 'val_every'):
+            if getattr(self, name) < 1:
+                raise TrainError(f'{name} must be >= 1, got {getattr(self, name)}')
+        if self.lr <= 0 or self.max_minutes <= 0 or self.checkpoint_minutes <= 0:
+            raise TrainError('lr, max_minutes and checkpoint_minutes must be > 0')
+        if self.stage1_steps < 0 or self.corr_weight < 0 or self.temperature <= 0:
+            raise TrainError('stage1_steps, corr_weight must be >= 0 and temperature > 0')
+
+
+class TripletObjective(nn.Module):
+    """Wraps FeatNet so one ``forward`` computes the loss (what DDP needs to hook)."""
+
+    def __init__(self, net: FeatNet, cfg: FeatNetTrainConfig):
+        super().__init__()
+        self.net, self.cfg = net, cfg
+
+    def _run(self, support, centers, stage2: bool):
+        if not stage2:
+            return self.net.describe(support, centers, None)['descriptor'], None
+        det = self.net.detect(support, centers)
+        desc = self.net.describe(support, centers, det['orientation'])['descriptor']
+        return desc, det['attention']
+
+    def forward(self, b: dict[str, torch.Tensor], stage2: bool) -> dict[str, torch.Tensor]:
+        """Loss terms of one batch of triplets (stage 2: with attention and orientation)."""
+        warped = b['anchor_centers'] @ b['R'].transpose(1, 2) + b['t'].unsqueeze(1)
+        anchor, attention = self._run(b['anchor_support'], b['anchor_centers'], stage2)
+        positive, _ = self._run(b['positive_support'], warped, stage2)
+        negative, _ = self._run(b['negative_support'], b['negative_centers'], stage2)
+        out = weighted_triplet_loss(anchor, positive, negative, attention, self.cfg.margin)
+        out['nce'] = correspondence_nce(anchor, positive, self.cfg.temperature)
+        out['loss'] = out['triplet'] + self.cfg.corr_weight * out['nce']
+        return out
+
+
+@torch.no_grad()
+def match_accuracy(
+    net: FeatNet, batch: dict[str, torch.Tensor], device: str, orient: bool = True
+) -> float:
+    """Held-out matching score at 1 m of FPS keypoints on held-out triplets.
+
+    Anchor keypoints count when a positive keypoint (independent FPS) lies within 0.75 m of
+    their true position; the score is the fraction whose nearest descriptor is < 1 m from it.
+    ``orient``: rotate neighbourhoods by the regressed orientation (stage 2).
+    """
+    net.eval()
+    hits, total = 0, 0
+    for i in range(batch['R'].shape[0]):
+        a_s, a_c = (
+            batch['anchor_support'][i : i + 1].to(device),
+            batch['anchor_centers'][i : i + 1],
+        )
+        p_s, p_c = (
+            batch['positive_support'][i : i + 1].to(device),
+            batch['positive_centers'][i : i + 1],
+        )
+        fa = _describe(net, a_s, a_c.to(device), orient)[0]
+        fp = _describe(net, p_s, p_c.to(device), orient)[0]
+        true = a_c[0] @ batch['R'][i].T + batch['t'][i]
+        has = torch.cdist(true, p_c[0]).amin(dim=1) < 0.75
+        match = p_c[0][torch.cdist(fa, fp).argmin(dim=1).cpu()]
+        ok = (match - true).norm(dim=1) < 1.0
+        hits, total = hits + int((ok & has).sum()), total + int(has.sum())
+    return hits / max(total, 1)
+
+
+def _describe(net: FeatNet, support, centers, orient: bool) -> torch.Tensor:
+    orientation = net.detect(support, centers)['orientation'] if orient else None
+    return net.describe(support, centers, orientation)['descriptor']
+
+
+def _reset_detector(net: FeatNet) -> None:
+    for mod in (net.det_mlp1, net.det_mlp2, net.attention_head, net.orientation_head):
+        for m in mod.modules():
+            if hasattr(m, 'reset_parameters'):
+                m.reset_parameters()
+
+
+def _out_dir(cfg: FeatNetTrainConfig) -> Path:
+    if cfg.out:
+        return Path(cfg.out)
+    root = Path('runs/featnet')
+    return root / datetime.now().strftime('%Y%m%d-%H%M%S')
+
+
+def _link_latest(out: Path) -> None:
+    latest = out.parent / 'latest'
+    if latest.is_symlink() or latest.exists():
+        latest.unlink()
+    latest.symlink_to(out.name)
+
+
+def _save(out: Path, net, opt, step, sampler, cfg, log_meta) -> None:
+    state = {
+        'step': step,
+        'model': net.state_dict(),
+        'optimizer': opt.state_dict(),
+        'sampler_rng': sampler.rng.bit_generator.state,
+        'torch_rng': torch.get_rng_state(),
+        'config': json.loads(json.dumps(asdict(cfg))),
+    }
+    tmp = out / 'checkpoint.pt.tmp'
+    torch.save(state, tmp)
+    tmp.replace(out / 'checkpoint.pt')
+    net.save(out / 'featnet.pt', step=step, seed=cfg.seed, **log_meta)
+
+
+def train_featnet(cfg: FeatNetTrainConfig, resume: str | None = None) -> Path:
+    """Train 3DFeat-Net per ``cfg`` and return the run directory.
+
+    ``resume``: a run directory or ``checkpoint.pt`` to continue (its directory becomes the
+    output).
+    """
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    rank = int(os.environ.get('RANK', '0'))
+    if world > 1:
+        dist.init_process_group('nccl' if cfg.device == 'cuda' else 'gloo')
+    device = cfg.device
+    if device == 'cuda':
+        device = f'cuda:{int(os.environ.get("LOCAL_RANK", "0"))}'
+        torch.cuda.set_device(device)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+    ckpt = None
+    if resume:
+        path = Path(resume)
+        path = path / 'checkpoint.pt' if path.is_dir() else path
+        if not path.is_file():
+            raise TrainError(f'{path}: checkpoint not found')
+        ckpt = torch.load(path, map_location='cpu', weights_only=False)
+        out = path.parent
+    else:
+        out = _out_dir(cfg)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / 'config.json').write_text(json.dumps(asdict(cfg), indent=2))
+        if not cfg.out and not resume:
+            _link_latest(out)
+
+    scans = load_real_scans(Path(cfg.data_root), exclude=cfg.holdout)
+    net = FeatNet(cfg.model).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    step = 0
+    sampler = TripletSampler(scans, cfg.pair, seed=cfg.seed * 1000 + rank)
+    if ckpt is not None:
+        net.load_state_dict(ckpt['model'])
+        opt.load_state_dict(ckpt['optimizer'])
+        step = ckpt['step']
+        sampler.rng.bit_generator.state = ckpt['sampler_rng']
+        torch.set_rng_state(ckpt['torch_rng'])
+    stage2 = step >= cfg.stage1_steps
+    if stage2:
+        sampler.config = replace(cfg.pair, random_yaw=True)
+    val = None
+    if rank == 0:
+        held = load_real_scans(Path(cfg.data_root)) if cfg.holdout else scans
+        held = {k: v for k, v in held.items() if k in cfg.holdout} or scans
+        if len(held) < 2:
+            held = {**held, **dict(list(scans.items())[:1])}
+        val = TripletSampler(held, replace(cfg.pair, random_yaw=True), seed=12345)
+        val = val.batch(cfg.val_triplets)
+
+    objective = TripletObjective(net, cfg)
+    model = objective
+    if world > 1:
+        model = nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
+    log = (out / 'log.jsonl').open('a') if rank == 0 else None
+    start = last_ckpt = time.monotonic()
+    bar = tqdm(total=cfg.max_steps, initial=step, disable=rank != 0, desc='featnet')
+    while step < cfg.max_steps:
+        if step == cfg.stage1_steps and not stage2:
+            stage2 = True
+            _reset_detector(net)
+            opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+            sampler.config = replace(cfg.pair, random_yaw=True)
+        net.train()
+        batch = {k: v.to(device) for k, v in sampler.batch(cfg.batch_size).items()}
+        losses = model(batch, stage2)
+        opt.zero_grad(set_to_none=True)
+        losses['loss'].backward()
+        opt.step()
+        step += 1
+        elapsed = time.monotonic() - start
+        stop = torch.tensor([float(elapsed > 60 * cfg.max_minutes)], device=device)
+        if world > 1:
+            dist.all_reduce(stop, op=dist.ReduceOp.MAX)
+        bar.update(1)
+        if rank == 0:
+            row = {k: round(float(v.detach()), 5) for k, v in losses.items()}
+            row.update(step=step, stage=2 if stage2 else 1, seconds=round(elapsed, 1))
+            bar.set_postfix(loss=row['loss'], stage=row['stage'])
+            if step % cfg.val_every == 0 or stop.item() or step == cfg.max_steps:
+                row['val_match_1m'] = round(match_accuracy(net, val, device, stage2), 4)
+            log.write(json.dumps(row) + '\n')
+            log.flush()
+            due = time.monotonic() - last_ckpt > 60 * cfg.checkpoint_minutes
+            if due or stop.item() or step == cfg.max_steps:
+                _save(out, net, opt, step, sampler, cfg, {'stage': row['stage']})
+                last_ckpt = time.monotonic()
+        if stop.item():
+            break
+    bar.close()
+    if log is not None:
+        log.close()
+    if world > 1:
+        dist.destroy_process_group()
+    return out

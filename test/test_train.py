@@ -1,0 +1,103 @@
+"""Training: losses, self-supervised triplets, and a 2-step run that checkpoints and resumes."""
+
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+from conftest import shared_data
+
+from skd_ros.nn.featnet import FeatNet
+from skd_ros.tools.train import main as train_main
+from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans
+from skd_ros.train.featnet_loop import FeatNetTrainConfig, TrainError
+from skd_ros.train.losses import correspondence_nce, weighted_triplet_loss
+
+TINY = PairConfig(support_points=2048, sample_points=1024, num_clusters=64)
+
+
+def test_weighted_triplet_loss_by_hand():
+    anchor = torch.eye(4).unsqueeze(0)  # 4 keypoints, 4-D unit descriptors
+    positive = anchor.clone()
+    negative = F.normalize(torch.ones(1, 4, 4), dim=-1)  # squared distance 2 - 2 * 0.5 = 1
+    out = weighted_triplet_loss(anchor, positive, negative, None, margin=0.2)
+    assert torch.isclose(out['d_pos'], torch.tensor(0.0), atol=1e-6)
+    assert torch.isclose(out['d_neg'], torch.tensor(1.0), atol=1e-5)
+    assert torch.isclose(out['triplet'], torch.tensor(0.0), atol=1e-6)  # max(0, 0 - 1 + 0.2)
+    far = -anchor  # keypoint 0 has its twin (d+ = 0); the others' nearest is e0 (d+ = 2)
+    far[0, 0] = anchor[0, 0]
+    uniform = weighted_triplet_loss(anchor, far, negative, None, 0.2)['triplet']
+    focused = weighted_triplet_loss(anchor, far, negative, torch.tensor([[1e6, 1, 1, 1.0]]), 0.2)
+    assert torch.isclose(uniform, torch.tensor(0.7), atol=1e-5)  # 1.5 - 1 + 0.2
+    assert torch.isclose(focused['triplet'], torch.tensor(0.0), atol=1e-5)  # attention on 0
+
+
+def test_correspondence_nce_prefers_matching_rows():
+    desc = F.normalize(torch.randn(1, 16, 8, generator=torch.Generator().manual_seed(0)), dim=-1)
+    good = correspondence_nce(desc, desc, temperature=0.05)
+    bad = correspondence_nce(desc, desc.roll(1, dims=1), temperature=0.05)
+    assert good < bad
+
+
+def test_triplet_sampler_pose_maps_anchor_onto_positive():
+    scans = load_real_scans(shared_data('real_scans'))
+    sampler = TripletSampler(scans, replace(TINY, random_yaw=True), seed=3)
+    b = sampler.batch(2)
+    assert b['anchor_support'].shape == (2, 2048, 3) and b['anchor_centers'].shape == (2, 64, 3)
+    warped = b['anchor_centers'] @ b['R'].transpose(1, 2) + b['t'].unsqueeze(1)
+    nearest = torch.cdist(warped, b['positive_support']).amin(dim=2)
+    negative = torch.cdist(b['anchor_centers'], b['negative_support']).amin(dim=2)
+    assert nearest.median() < 0.5 and nearest.median() < negative.median()
+
+
+def test_config_validation():
+    with pytest.raises(TrainError, match='device'):
+        FeatNetTrainConfig(device='tpu')
+    with pytest.raises(TrainError, match='batch_size'):
+        FeatNetTrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match='keep_fraction'):
+        PairConfig(keep_fraction=0.0)
+
+
+def test_two_step_training_writes_a_resumable_checkpoint(tmp_path):
+    root = shared_data('real_scans')
+    out = tmp_path / 'run'
+    args = [
+        'featnet',
+        '--data-root',
+        str(root),
+        '--out',
+        str(out),
+        '--max-steps',
+        '2',
+        '--stage1-steps',
+        '1',
+        '--batch-size',
+        '1',
+        '--val-every',
+        '2',
+        '--val-triplets',
+        '1',
+        '--support-points',
+        '2048',
+        '--sample-points',
+        '1024',
+        '--num-clusters',
+        '64',
+        '--threads',
+        '1',
+        '--corr-weight',
+        '1.0',
+    ]
+    train_main(args)
+    rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in rows] == [1, 2] and [r['stage'] for r in rows] == [1, 2]
+    assert all(torch.isfinite(torch.tensor(r['loss'])) for r in rows)
+    assert 0.0 <= rows[-1]['val_match_1m'] <= 1.0
+    assert torch.load(out / 'checkpoint.pt', weights_only=False)['step'] == 2
+    FeatNet.load(out / 'featnet.pt')
+    train_main([*args[:6], '3', *args[7:], '--resume', str(out)])
+    rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in rows] == [1, 2, 3]
+    assert torch.load(out / 'checkpoint.pt', weights_only=False)['step'] == 3
