@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -210,7 +211,9 @@ def train_featnet(cfg: FeatNetTrainConfig, resume: str | None = None) -> Path:
         net.load_state_dict(ckpt['model'])
         opt.load_state_dict(ckpt['optimizer'])
         step = ckpt['step']
-        sampler.rng.bit_generator.state = ckpt['sampler_rng']
+        sampler.rng.bit_generator.state = ckpt['sampler_rng']  # rank 0's stream
+        if rank > 0:
+            sampler.rng = np.random.default_rng([cfg.seed, rank, step])
         torch.set_rng_state(ckpt['torch_rng'])
     stage2 = step >= cfg.stage1_steps
     if stage2:
@@ -235,6 +238,9 @@ def train_featnet(cfg: FeatNetTrainConfig, resume: str | None = None) -> Path:
         if step == cfg.stage1_steps and not stage2:
             stage2 = True
             _reset_detector(net)
+            if world > 1:  # every rank must start stage 2 from rank 0's detector
+                for t in [*net.parameters(), *net.buffers()]:
+                    dist.broadcast(t.data, src=0)
             opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
             sampler.config = replace(cfg.pair, random_yaw=True)
         net.train()
