@@ -35,7 +35,7 @@ from skd_ros.metrics import (
     repeatability,
 )
 from skd_ros.pipeline import ConfigError, Keypoints, Pipeline, PipelineConfig
-from skd_ros.registration import RansacConfig, pose_errors, register
+from skd_ros.registration import RansacConfig, pose_errors, refine_icp, register
 
 FPFH_SUFFIX = '+fpfh'
 
@@ -55,6 +55,7 @@ class EvaluationConfig:
     fpfh_radius: float = 2.0
     fpfh_max_nn: int = 100
     normal_radius: float = 1.0
+    icp: bool = False  # also refine each RANSAC pose with point-to-plane ICP (1 m) and report it
 
     def validate(self) -> EvaluationConfig:
         """Raise ``ConfigError`` naming the field and the problem."""
@@ -160,6 +161,8 @@ def _evaluate_method(
     """All metrics of one method at one K."""
     target_cache: dict[int, tuple[Keypoints, np.ndarray]] = {}
     stage_ms: dict[str, list[float]] = {'detect': [], 'describe': [], 'ransac': []}
+    if config.icp:
+        stage_ms['icp'] = []
     errors, rows = [], []
 
     def keypoints(points: np.ndarray) -> tuple[Keypoints, np.ndarray]:
@@ -184,7 +187,7 @@ def _evaluate_method(
     for pair in pairs:
         if pair.i not in target_cache:
             target_cache[pair.i] = keypoints(pair.target)
-        target, _ = target_cache[pair.i]
+        target, target_cloud = target_cache[pair.i]
         source, source_cloud = keypoints(pair.source)
         transform = pair.T_target_source
         pair_errors = matching_errors(
@@ -194,27 +197,35 @@ def _evaluate_method(
         reg = register(source.xyz, source.descriptor, target.xyz, target.descriptor, config.ransac)
         stage_ms['ransac'].append(reg.time_ms)
         pose = pose_errors(reg.transform, transform)
-        rows.append(
-            {
-                'i': pair.i,
-                'j': pair.j,
-                'yaw_deg': math.degrees(pair.yaw_rad),
-                'keypoints': [len(target), len(source)],
-                'matching_score_1m': matching_score(pair_errors),
-                'anchors_in_overlap': int(pair_errors.size),
-                'repeatability_0.5m': repeatability(target.xyz, source.xyz, transform),
-                'rte_m': pose.rte_m,
-                'rre_deg': pose.rre_deg,
-                'rre_euler_deg': pose.rre_euler_deg,
-                'iterations': reg.iterations,
-                'inlier_ratio': reg.inlier_ratio,
+        row = {
+            'i': pair.i,
+            'j': pair.j,
+            'yaw_deg': math.degrees(pair.yaw_rad),
+            'keypoints': [len(target), len(source)],
+            'matching_score_1m': matching_score(pair_errors),
+            'anchors_in_overlap': int(pair_errors.size),
+            'repeatability_0.5m': repeatability(target.xyz, source.xyz, transform),
+            'rte_m': pose.rte_m,
+            'rre_deg': pose.rre_deg,
+            'rre_euler_deg': pose.rre_euler_deg,
+            'iterations': reg.iterations,
+            'inlier_ratio': reg.inlier_ratio,
+        }
+        if config.icp:
+            icp = refine_icp(source_cloud, target_cloud, reg.transform, max_distance=1.0)
+            stage_ms['icp'].append(icp.time_ms)
+            refined = pose_errors(icp.transform, transform)
+            row |= {
+                'icp_rte_m': refined.rte_m,
+                'icp_rre_deg': refined.rre_deg,
+                'icp_rre_euler_deg': refined.rre_euler_deg,
             }
-        )
+        rows.append(row)
         bar.update()
 
     pooled = np.concatenate(errors) if errors else np.zeros(0)
     column = {key: np.array([row[key] for row in rows]) for key in rows[0]} if rows else {}
-    return {
+    summary = {
         'matching_score_1m': matching_score(pooled),
         'matching_curve': matching_curve(pooled, MATCHING_THRESHOLDS_M),
         'repeatability_0.5m': float(np.mean(column['repeatability_0.5m'])) if rows else 0.0,
@@ -228,6 +239,15 @@ def _evaluate_method(
         'time_ms': {stage: float(np.mean(v)) if v else 0.0 for stage, v in stage_ms.items()},
         'per_pair': rows,
     }
+    if config.icp and rows:
+        summary['registration_icp'] = registration_table(
+            column['icp_rte_m'],
+            column['icp_rre_deg'],
+            column['iterations'],
+            column['inlier_ratio'],
+            rre_euler_deg=column['icp_rre_euler_deg'],
+        )
+    return summary
 
 
 def format_table(results: dict) -> str:
@@ -275,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
     parser.add_argument('--num-candidates', type=int, default=PipelineConfig.num_candidates)
     parser.add_argument('--seed', type=int, default=0, help='pipeline and RANSAC seed')
+    parser.add_argument('--icp', action='store_true', help='also report ICP-refined poses')
     parser.add_argument('--output', default=None, help='write the results JSON here')
     parser.add_argument('--no-progress', action='store_true')
     args = parser.parse_args(argv)
@@ -292,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
         ),
         ransac=RansacConfig(seed=args.seed),
+        icp=args.icp,
     )
     results = evaluate(config, progress=not args.no_progress)
     print(format_table(results))

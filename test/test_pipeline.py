@@ -5,12 +5,14 @@ import pytest
 import torch
 from conftest import shared_data
 
+from skd_ros.datasets import read_pairs
 from skd_ros.datasets.kitti import read_bin
 from skd_ros.detectors import UnknownDetectorError, available_detectors, make_detector
+from skd_ros.evaluation import EvaluationConfig, evaluate, format_table, load_pairs
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet
 from skd_ros.nn.ops import knn
 from skd_ros.pipeline import ConfigError, Keypoints, Pipeline, PipelineConfig
-from skd_ros.registration import RansacConfig, pose_errors, register
+from skd_ros.registration import RansacConfig, pose_errors, register, transform_points
 
 
 @pytest.fixture(scope='module')
@@ -203,3 +205,41 @@ def test_shipped_featnet_registers_two_kitti_scans(shipped_pipeline):
                       RansacConfig())  # fmt: skip
     errors = pose_errors(result.transform, truth)
     assert errors.rte_m <= 2.0 and errors.rre_deg <= 5.0, errors
+
+
+# -- evaluation on real pairs ---------------------------------------------------------------
+
+
+def test_load_pairs_rotates_the_source_and_updates_the_truth():
+    data = shared_data('kitti00')
+    pair = load_pairs(data, yaw_seed=3)[0]
+    original, _ = read_bin(data / f'{pair.j:06d}.bin', 'kitti')
+    truth = read_pairs(data / 'pairs_refined.txt')[0].T_i_j
+    assert not np.allclose(pair.source[:10], original[:10])
+    np.testing.assert_allclose(
+        transform_points(pair.source[:100], pair.T_target_source),
+        transform_points(original[:100], truth),
+        atol=1e-4,
+    )
+
+
+def test_evaluate_returns_the_documented_shape(untrained_weights):
+    data = shared_data('kitti00')
+    config = EvaluationConfig(
+        data=str(data),
+        methods=('random', 'random+fpfh'),
+        num_keypoints=(64,),
+        max_pairs=1,
+        pipeline=PipelineConfig(featnet_weights=untrained_weights),
+    )
+    results = evaluate(config, progress=False)
+    assert results['pairs'] == 1 and set(results['detectors']) == {'random', 'random+fpfh'}
+    entry = results['detectors']['random']['64']
+    assert 0 <= entry['matching_score_1m'] <= 1 and 0 <= entry['repeatability_0.5m'] <= 1
+    assert len(entry['matching_curve']) == 100 and entry['matching_curve'][1.0] == pytest.approx(
+        entry['matching_score_1m']
+    )
+    assert set(entry['registration']) >= {'success_rate', 'rte_m', 'rre_deg', 'iterations_mean',
+                                          'inlier_ratio_mean'}  # fmt: skip
+    assert set(entry['time_ms']) == {'detect', 'describe', 'ransac'}
+    assert '| random+fpfh | 64 |' in format_table(results)
