@@ -21,7 +21,8 @@ import rclpy
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rcl_interfaces.srv import SetParameters
-from rclpy.node import Node
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 BIN = Path(sys.executable).parent
@@ -39,15 +40,61 @@ def random_domain() -> int:
     return random.SystemRandom().randint(1, 100)
 
 
-@contextmanager
-def ros_context(domain: int) -> Iterator[None]:
-    """Init rclpy on ``domain`` (also exported for subprocesses) and shut it down afterwards."""
-    os.environ['ROS_DOMAIN_ID'] = str(domain)
-    rclpy.init(domain_id=domain)
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
+class RosTester:
+    """A test node in its own rclpy context and executor, on a given ROS domain.
+
+    ``ROS_DOMAIN_ID`` is also exported, so node processes started afterwards join the domain.
+    """
+
+    def __init__(self, domain: int, name: str = 'skd_tester') -> None:
+        os.environ['ROS_DOMAIN_ID'] = str(domain)
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def close(self) -> None:
+        """Destroy the node and shut the context down."""
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def inbox(self, msg_type: Any, topic: str, qos: Any = 10) -> list[Any]:
+        """Subscribe to ``topic``; return the list that every message is appended to."""
+        messages: list[Any] = []
+        self.node.create_subscription(msg_type, topic, messages.append, qos)
+        return messages
+
+    def spin_until(self, predicate: Callable[[], Any], timeout: float) -> Any:
+        """Spin until ``predicate()`` is truthy (returned) or ``timeout`` s pass (None)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            value = predicate()
+            if value:
+                return value
+            self.executor.spin_once(timeout_sec=0.05)
+        return predicate() or None
+
+    def call(self, client: Any, request: Any, timeout: float = 30.0) -> Any:
+        """Call a service (waiting for it); fail the test on timeout."""
+        assert client.wait_for_service(timeout_sec=timeout), f'no service {client.srv_name}'
+        future = client.call_async(request)
+        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
+        assert future.done(), f'service {client.srv_name} did not answer in {timeout} s'
+        return future.result()
+
+    def set_parameters(self, target: str, **values: Any) -> list[Any]:
+        """Set parameters of ``target`` through its ``set_parameters`` service."""
+        client = self.node.create_client(SetParameters, f'/{target}/set_parameters')
+        request = SetParameters.Request()
+        request.parameters = [
+            Parameter(name, value=value).to_parameter_msg() for name, value in values.items()
+        ]
+        try:
+            return list(self.call(client, request).results)
+        finally:
+            self.node.destroy_client(client)
 
 
 @contextmanager
@@ -82,53 +129,52 @@ def read_log(name: str) -> str:
     return (LOG_DIR / f'{name}.log').read_text()
 
 
-def spin_until(node: Node, predicate: Callable[[], Any], timeout: float) -> Any:
-    """Spin ``node`` until ``predicate()`` is truthy (returned) or ``timeout`` s pass (None)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        rclpy.spin_once(node, timeout_sec=0.05)
-    return predicate() or None
-
-
-def call(node: Node, client: Any, request: Any, timeout: float = 30.0) -> Any:
-    """Call a service (waiting for it) and return the response; fail the test on timeout."""
-    assert client.wait_for_service(timeout_sec=timeout), f'service {client.srv_name} not found'
-    future = client.call_async(request)
-    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout)
-    assert future.done(), f'service {client.srv_name} did not answer in {timeout} s'
-    return future.result()
-
-
 class LifecycleClient:
     """The lifecycle services of one node: ``get_state``, ``change_state``."""
 
-    def __init__(self, node: Node, target: str) -> None:
-        self._node = node
-        self._get = node.create_client(GetState, f'/{target}/get_state')
-        self._change = node.create_client(ChangeState, f'/{target}/change_state')
+    def __init__(self, tester: RosTester, target: str) -> None:
+        self._tester = tester
+        self._get = tester.node.create_client(GetState, f'/{target}/get_state')
+        self._change = tester.node.create_client(ChangeState, f'/{target}/change_state')
 
     def state(self) -> str:
         """Return the target's current state label ('unconfigured', 'inactive', 'active', ...)."""
-        return call(self._node, self._get, GetState.Request()).current_state.label
+        return self._tester.call(self._get, GetState.Request()).current_state.label
 
     def change(self, transition: str, timeout: float = 60.0) -> bool:
         """Trigger ``transition`` (a TRANSITIONS key); return whether it succeeded."""
         request = ChangeState.Request()
         request.transition.id = TRANSITIONS[transition]
-        return call(self._node, self._change, request, timeout).success
+        return self._tester.call(self._change, request, timeout).success
 
 
-def set_parameters(node: Node, target: str, **values: Any) -> list[Any]:
-    """Set parameters of ``target`` through its ``set_parameters`` service; return the results."""
-    client = node.create_client(SetParameters, f'/{target}/set_parameters')
-    request = SetParameters.Request()
-    request.parameters = [
-        Parameter(name, value=value).to_parameter_msg() for name, value in values.items()
-    ]
-    try:
-        return list(call(node, client, request).results)
-    finally:
-        node.destroy_client(client)
+def weights_path(tmp_dir: Path) -> Path:
+    """Return the shipped 3DFeat-Net weights, or (until they ship) a seeded untrained model's.
+
+    The node tests check plumbing and pose chaining, which do not need a trained descriptor;
+    an untrained 3DFeat-Net still registers simulated scans (see docs/results/nodes.md).
+    """
+    from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, FeatNetConfig
+
+    if DEFAULT_WEIGHTS.is_file():
+        return DEFAULT_WEIGHTS
+    import torch
+
+    torch.manual_seed(0)
+    path = tmp_dir / 'featnet_untrained.pt'
+    FeatNet(FeatNetConfig()).save(path)
+    return path
+
+
+def simulated_scans(n: int) -> list[tuple[Any, Any]]:
+    """``n`` consecutive simulated HDL-64 scans: (structured points, exact 4x4 pose)."""
+    from skd_ros.sim.config import SequenceConfig
+    from skd_ros.sim.sequence import Sequence
+
+    sequence = Sequence(SequenceConfig(seed=0, n_scans=n, azimuth_steps=1024))
+    return [(frame.scan.points, frame.pose) for frame in sequence]
+
+
+def stamp_of(msg: Any) -> tuple[int, int]:
+    """Return the (sec, nanosec) of a message's header stamp."""
+    return msg.header.stamp.sec, msg.header.stamp.nanosec

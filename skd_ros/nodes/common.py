@@ -24,6 +24,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Header
 
+SIGNAL_POLL_S = 0.2
 RELIABILITY = {
     'best_effort': ReliabilityPolicy.BEST_EFFORT,
     'reliable': ReliabilityPolicy.RELIABLE,
@@ -160,7 +161,8 @@ def spin(node_class: Callable[[], LifecycleNode], args: Sequence[str] | None = N
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        executor.spin()
+        while True:  # wake up regularly: Python runs signal handlers only between waits
+            executor.spin_once(timeout_sec=SIGNAL_POLL_S)
     except KeyboardInterrupt:
         pass
     finally:

@@ -122,8 +122,8 @@ class DetectorNode(LifecycleNode):
         self._pending_lock = threading.Lock()
         self._worker: Worker | None = None
         self._subscription = None
-        self._publishers: dict[str, Any] = {}
-        self._timers: list[Any] = []
+        self._outputs: dict[str, Any] = {}
+        self._report_timers: list[Any] = []
         self._stats = ScanStats(COUNTERS)
         self._last: dict[str, Any] = {}  # last scan's keypoints, latency, timings (diagnostics)
         self._reported: dict[str, int] = {}  # counters at the previous diagnostics message
@@ -214,7 +214,7 @@ class DetectorNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self._config, self._pipeline, self._pending = config, pipeline, None
         qos = output_qos(self.get_parameter('qos_depth').value)
-        self._publishers = {
+        self._outputs = {
             'keypoints': self.create_lifecycle_publisher(PointCloud2, 'skd/keypoints', qos),
             'descriptors': self.create_lifecycle_publisher(PointCloud2, 'skd/descriptors', qos),
             'diagnostics': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', 10),
@@ -229,7 +229,7 @@ class DetectorNode(LifecycleNode):
             self.get_parameter('qos_reliability').value, self.get_parameter('qos_depth').value
         )
         self._subscription = self.create_subscription(PointCloud2, 'points', self._on_points, qos)
-        self._timers = [
+        self._report_timers = [
             self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics),
             self.create_timer(LOG_PERIOD_S, self._log_summary),
         ]
@@ -262,14 +262,14 @@ class DetectorNode(LifecycleNode):
         if self._worker is not None:
             self._worker.stop()
             self._worker = None
-        for timer in self._timers:
+        for timer in self._report_timers:
             self.destroy_timer(timer)
-        self._timers = []
+        self._report_timers = []
 
     def _release_configured(self) -> None:
-        for publisher in self._publishers.values():
+        for publisher in self._outputs.values():
             self.destroy_lifecycle_publisher(publisher)
-        self._publishers = {}
+        self._outputs = {}
         self._pipeline = self._config = self._pending = None
 
     # ----------------------------------------------------------------- scans
@@ -298,10 +298,10 @@ class DetectorNode(LifecycleNode):
                     throttle_duration_sec=WARN_THROTTLE_S,
                 )
             header = Header(stamp=msg.header.stamp, frame_id=self._frame_id or msg.header.frame_id)
-            self._publishers['keypoints'].publish(
+            self._outputs['keypoints'].publish(
                 keypoints_cloud(header, keypoints.xyz, keypoints.score)
             )
-            self._publishers['descriptors'].publish(
+            self._outputs['descriptors'].publish(
                 descriptors_cloud(header, keypoints.xyz, keypoints.score, keypoints.descriptor)
             )
             latency = monotonic_ms() - received_ms
@@ -380,7 +380,7 @@ class DetectorNode(LifecycleNode):
         message = 'ok' if not grew else 'new: ' + ', '.join(grew)
         values = {**counts, 'median_latency_ms': _fmt(median)}
         values.update({f'last_{key}': _fmt(value) for key, value in self._last.items()})
-        self._publishers['diagnostics'].publish(
+        self._outputs['diagnostics'].publish(
             diagnostic_array(
                 self.get_clock().now().to_msg(),
                 f'{self.get_name()}: keypoints',

@@ -80,8 +80,8 @@ class RegistrationNode(LifecycleNode):
         self._chain: OdometryChain | None = None
         self._config: OdometryConfig | None = None
         self._worker: Worker | None = None
-        self._subscriptions: list[Any] = []
-        self._publishers: dict[str, Any] = {}
+        self._inputs: list[Any] = []
+        self._outputs: dict[str, Any] = {}
         self._raw: OrderedDict[tuple[int, int], PointCloud2] = OrderedDict()
         self._raw_lock = threading.Lock()
         self._stats = ScanStats(COUNTERS)
@@ -160,7 +160,7 @@ class RegistrationNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self._config = config
         qos = output_qos(self.get_parameter('qos_depth').value)
-        self._publishers = {
+        self._outputs = {
             'odometry': self.create_lifecycle_publisher(Odometry, 'skd/odometry', qos),
             'pose': self.create_lifecycle_publisher(PoseStamped, 'skd/pose', qos),
             'relative': self.create_lifecycle_publisher(PoseStamped, 'skd/relative_pose', qos),
@@ -181,7 +181,7 @@ class RegistrationNode(LifecycleNode):
             )
             return
         self._tf_message = TFMessage
-        self._publishers['tf'] = self.create_lifecycle_publisher(TFMessage, '/tf', 100)
+        self._outputs['tf'] = self.create_lifecycle_publisher(TFMessage, '/tf', 100)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start the worker and subscribe to the descriptors (and raw points for ICP)."""
@@ -189,12 +189,12 @@ class RegistrationNode(LifecycleNode):
         qos = input_qos(
             self.get_parameter('qos_reliability').value, self.get_parameter('qos_depth').value
         )
-        self._subscriptions = [
+        self._inputs = [
             self.create_subscription(PointCloud2, 'skd/descriptors', self._on_descriptors, qos)
         ]
         if self._config.icp_refine:
             raw_qos = input_qos('best_effort', self.get_parameter('qos_depth').value)
-            self._subscriptions.append(
+            self._inputs.append(
                 self.create_subscription(PointCloud2, 'points', self._on_points, raw_qos)
             )
         self.get_logger().info('active')
@@ -218,9 +218,9 @@ class RegistrationNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _release_active(self) -> None:
-        for subscription in self._subscriptions:
+        for subscription in self._inputs:
             self.destroy_subscription(subscription)
-        self._subscriptions = []
+        self._inputs = []
         if self._worker is not None:
             self._worker.stop()
             self._worker = None
@@ -228,9 +228,9 @@ class RegistrationNode(LifecycleNode):
             self._raw.clear()
 
     def _release_configured(self) -> None:
-        for publisher in self._publishers.values():
+        for publisher in self._outputs.values():
             self.destroy_lifecycle_publisher(publisher)
-        self._publishers = {}
+        self._outputs = {}
         self._chain = self._config = self._tf_message = None
 
     # ----------------------------------------------------------------- scans
@@ -287,21 +287,21 @@ class RegistrationNode(LifecycleNode):
         odometry = Odometry(header=Header(stamp=stamp, frame_id=odom_frame), child_frame_id=child)
         odometry.pose.pose = pose
         odometry.pose.covariance = _covariance(step.ok)
-        self._publishers['odometry'].publish(odometry)
-        self._publishers['pose'].publish(
+        self._outputs['odometry'].publish(odometry)
+        self._outputs['pose'].publish(
             PoseStamped(header=Header(stamp=stamp, frame_id=odom_frame), pose=pose)
         )
-        self._publishers['relative'].publish(
+        self._outputs['relative'].publish(
             PoseStamped(header=Header(stamp=stamp, frame_id=child), pose=_pose(step.relative))
         )
-        if 'tf' in self._publishers:
+        if 'tf' in self._outputs:
             transform = TransformStamped(
                 header=Header(stamp=stamp, frame_id=odom_frame), child_frame_id=child
             )
             position = pose.position
             transform.transform.translation = Vector3(x=position.x, y=position.y, z=position.z)
             transform.transform.rotation = pose.orientation
-            self._publishers['tf'].publish(self._tf_message(transforms=[transform]))
+            self._outputs['tf'].publish(self._tf_message(transforms=[transform]))
         self._stats.count('registered' if step.ok else 'failed')
         self._stats.latency(latency_ms)
         if not step.ok:
@@ -325,7 +325,7 @@ class RegistrationNode(LifecycleNode):
         values.update(counts)
         values['median_latency_ms'] = 'n/a' if median is None else f'{median:.1f}'
         level = DiagnosticStatus.OK if step.ok else DiagnosticStatus.WARN
-        self._publishers['diagnostics'].publish(
+        self._outputs['diagnostics'].publish(
             diagnostic_array(stamp, f'{self.get_name()}: registration', level, step.status, values)
         )
 

@@ -1,0 +1,282 @@
+"""skd_detector over real DDS: the node runs as a process from its console script.
+
+Keypoints and descriptors of simulated (and, when present, KITTI) scans, headers, runtime
+parameters, bad inputs, and the lifecycle driven through its services.
+"""
+
+from __future__ import annotations
+
+import array
+import signal
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+from builtin_interfaces.msg import Time  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from ros_helpers import (  # noqa: E402
+    LifecycleClient,
+    RosTester,
+    node_process,
+    random_domain,
+    read_log,
+    simulated_scans,
+    stamp_of,
+    weights_path,
+)
+from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
+from std_msgs.msg import Header  # noqa: E402
+
+from skd_ros.cloud import create_cloud, points_from_xyz, read_points  # noqa: E402
+from skd_ros.nodes.messages import descriptor_fields, descriptors_from_cloud  # noqa: E402
+
+K = 128
+START_TIMEOUT_S = 60.0  # torch import + model load on a busy 2-core machine
+SCAN_TIMEOUT_S = 30.0
+COMMON_ARGS = ['-p', f'num_keypoints:={K}', '-p', 'num_candidates:=1024', '-p', 'max_points:=8192']
+
+
+@pytest.fixture(scope='module')
+def tester():
+    tester = RosTester(random_domain(), 'detector_tester')
+    try:
+        yield tester
+    finally:
+        tester.close()
+
+
+@pytest.fixture(scope='module')
+def weights(tmp_path_factory):
+    return weights_path(tmp_path_factory.mktemp('weights'))
+
+
+@pytest.fixture(scope='module')
+def scans():
+    return simulated_scans(2)
+
+
+class Probe:
+    """Publishes scans on one topic and collects the detector's outputs and diagnostics."""
+
+    def __init__(self, tester: RosTester, topic: str, node_name: str = 'skd_detector') -> None:
+        self.tester = tester
+        self.publisher = tester.node.create_publisher(PointCloud2, topic, 10)
+        self.keypoints = tester.inbox(PointCloud2, '/skd/keypoints')
+        self.descriptors = tester.inbox(PointCloud2, '/skd/descriptors')
+        self.diagnostics = tester.inbox(DiagnosticArray, '/diagnostics')
+        self.node_name = node_name
+        self._sec = 1000
+
+    def publish(self, msg: PointCloud2) -> tuple[int, int]:
+        """Publish ``msg`` with a new stamp; return the stamp."""
+        self._sec += 1
+        msg.header.stamp = Time(sec=self._sec, nanosec=500)
+        self.publisher.publish(msg)
+        return self._sec, 500
+
+    def wait_output(self, stamp: tuple[int, int], timeout: float = SCAN_TIMEOUT_S):
+        """Return the (keypoints, descriptors) messages with ``stamp``, or None."""
+
+        def found():
+            kp = [m for m in self.keypoints if stamp_of(m) == stamp]
+            de = [m for m in self.descriptors if stamp_of(m) == stamp]
+            return (kp[0], de[0]) if kp and de else None
+
+        return self.tester.spin_until(found, timeout)
+
+    def counter(self, name: str) -> int:
+        """Return the latest value of a diagnostics counter (-1: no diagnostics yet)."""
+        for array_msg in reversed(self.diagnostics):
+            for status in array_msg.status:
+                if status.name == f'{self.node_name}: keypoints':
+                    return int({v.key: v.value for v in status.values}[name])
+        return -1
+
+    def wait_counter(self, name: str, at_least: int, timeout: float = SCAN_TIMEOUT_S) -> int:
+        self.tester.spin_until(lambda: self.counter(name) >= at_least, timeout)
+        return self.counter(name)
+
+
+def cloud(points: np.ndarray, frame: str = 'lidar') -> PointCloud2:
+    return create_cloud(Header(frame_id=frame), points)
+
+
+@pytest.fixture(scope='module')
+def detector(tester, weights):
+    """Run an autostarted detector on /det/points (reliable input, for the big cloud)."""
+    args = [*COMMON_ARGS, '-p', f'featnet_weights:={weights}', '-p', 'qos_reliability:=reliable']
+    with node_process('skd_detector', [*args, '-r', 'points:=/det/points'], 'detector') as process:
+        probe = Probe(tester, '/det/points')
+        state = LifecycleClient(tester, 'skd_detector').state
+        assert tester.spin_until(lambda: state() == 'active', START_TIMEOUT_S), read_log(
+            'detector'
+        )
+        yield probe, process
+
+
+def test_keypoints_and_descriptors_of_a_simulated_scan(detector, scans):
+    probe, _ = detector
+    points, _ = scans[0]
+    stamp = probe.publish(cloud(points, 'velodyne'))
+    output = probe.wait_output(stamp)
+    assert output, read_log('detector')
+    keypoints, descriptors = output
+    for msg in (keypoints, descriptors):
+        assert msg.header.frame_id == 'velodyne'
+        assert msg.width == K and msg.height == 1
+    assert [f.name for f in keypoints.fields] == ['x', 'y', 'z', 'score']
+    assert [f.name for f in descriptors.fields] == ['x', 'y', 'z', 'score', *descriptor_fields(32)]
+    assert all(f.datatype == PointField.FLOAT32 and f.count == 1 for f in descriptors.fields)
+    xyz, score, descriptor = descriptors_from_cloud(descriptors)
+    kp = read_points(keypoints)
+    np.testing.assert_array_equal(np.stack([kp['x'], kp['y'], kp['z']], axis=1), xyz)
+    np.testing.assert_array_equal(kp['score'], score)
+    np.testing.assert_allclose(np.linalg.norm(descriptor, axis=1), 1.0, atol=1e-5)
+    # Keypoints are voxel averages (0.2 m) of the input: each lies close to an input point.
+    cloud_xyz = np.stack([points['x'], points['y'], points['z']], axis=1)
+    gap = np.min(np.linalg.norm(xyz[:, None] - cloud_xyz[None, ::4], axis=2), axis=1)
+    assert np.median(gap) < 0.3
+
+
+def test_kitti_scan(detector):
+    from conftest import shared_data
+
+    path = shared_data('kitti00') / '000000.bin'
+    raw = np.fromfile(path, np.float32).reshape(-1, 4)
+    probe, _ = detector
+    stamp = probe.publish(cloud(points_from_xyz(raw[:, :3], intensity=raw[:, 3]), 'velo_link'))
+    output = probe.wait_output(stamp)
+    assert output, read_log('detector')
+    xyz, _, descriptor = descriptors_from_cloud(output[1])
+    assert output[1].header.frame_id == 'velo_link'
+    assert len(xyz) == K and descriptor.shape == (K, 32)
+    assert np.all(np.linalg.norm(xyz, axis=1) <= 80.0 + 1e-3)  # max_range default
+
+
+def test_runtime_parameters(detector, tester, scans):
+    probe, _ = detector
+    rejected = {
+        'num_keypoints': 0,  # outside the declared integer range
+        'detector': 'no_such_detector',
+        'featnet_weights': '/nonexistent/featnet.pt',
+        'max_range': -1.0,
+        'qos_depth': 3,  # read-only
+    }
+    for name, value in rejected.items():
+        (result,) = tester.set_parameters('skd_detector', **{name: value})
+        assert not result.successful, name
+        assert result.reason, name
+    (result,) = tester.set_parameters('skd_detector', detector='no_such_detector')
+    assert 'detector' in result.reason and 'featnet' in result.reason
+
+    results = tester.set_parameters('skd_detector', num_keypoints=40, frame_id='override')
+    assert all(r.successful for r in results), results
+    try:
+        stamp = probe.publish(cloud(scans[1][0]))
+        output = probe.wait_output(stamp)
+        assert output, read_log('detector')
+        assert output[0].width == 40 and output[1].width == 40
+        assert output[0].header.frame_id == 'override'
+    finally:
+        tester.set_parameters('skd_detector', num_keypoints=K, frame_id='')
+
+
+def _bad_clouds() -> dict[str, tuple[PointCloud2, str]]:
+    """Name -> (cloud, the counter it must raise)."""
+    rng = np.random.default_rng(1)
+    good = points_from_xyz(rng.uniform(-20, 20, (5000, 3)))
+    no_xyz = np.zeros(100, [('a', np.float32), ('b', np.float32), ('c', np.float32)])
+    truncated = cloud(good)
+    truncated.data = array.array('B', bytes(truncated.data)[: len(truncated.data) // 2])
+    nan = good.copy()
+    nan['x'] = np.nan
+    partly = good.copy()
+    partly['y'][::3] = np.inf
+    partly['z'][1::3] = np.nan
+    return {
+        'no x/y/z': (cloud(no_xyz), 'malformed'),
+        'truncated': (truncated, 'malformed'),
+        'all NaN': (cloud(nan), 'empty'),
+        'empty': (cloud(good[:0]), 'empty'),
+        'NaN/inf points': (cloud(partly), 'nonfinite'),
+        'fewer points than K': (cloud(good[:30]), 'few_keypoints'),
+    }
+
+
+def test_bad_inputs_are_counted_and_survived(detector, scans):
+    probe, process = detector
+    for name, (msg, counter) in _bad_clouds().items():
+        before = probe.wait_counter(counter, 0)
+        probe.publish(msg)
+        assert probe.wait_counter(counter, before + 1) == before + 1, (name, read_log('detector'))
+        assert process.poll() is None, name
+    # A 2-million-point cloud is subsampled to max_points and still gives K keypoints.
+    rng = np.random.default_rng(2)
+    huge = points_from_xyz(rng.uniform(-60, 60, (2_000_000, 3)), intensity=np.ones(2_000_000))
+    stamp = probe.publish(cloud(huge))
+    output = probe.wait_output(stamp, timeout=90.0)
+    assert output, read_log('detector')
+    assert output[0].width == K
+    assert probe.counter('oversize') >= 1
+    # ... and good scans still go through.
+    stamp = probe.publish(cloud(scans[0][0]))
+    assert probe.wait_output(stamp), read_log('detector')
+    log = read_log('detector')
+    for text in ('malformed PointCloud2 skipped', 'empty scan', 'NaN/inf', 'subsampled'):
+        assert text in log, text
+
+
+def test_lifecycle_through_services(tester, weights, scans):
+    """autostart:=false; a failed configure; configure, activate, deactivate, cleanup."""
+    args = [
+        *COMMON_ARGS,
+        '-p', 'autostart:=false',
+        '-p', 'featnet_weights:=/nonexistent/featnet.pt',
+        '-r', '__node:=skd_detector_lc',
+        '-r', 'points:=/lc/points',
+        '-r', 'skd/keypoints:=/lc/keypoints',
+        '-r', 'skd/descriptors:=/lc/descriptors',
+    ]  # fmt: skip
+    with node_process('skd_detector', args, 'detector_lc') as process:
+        lifecycle = LifecycleClient(tester, 'skd_detector_lc')
+        probe = Probe(tester, '/lc/points', 'skd_detector_lc')
+        probe.keypoints = tester.inbox(PointCloud2, '/lc/keypoints')
+        probe.descriptors = tester.inbox(PointCloud2, '/lc/descriptors')
+        assert lifecycle.state() == 'unconfigured'
+
+        assert lifecycle.change('configure') is False  # the weights file does not exist
+        assert lifecycle.state() == 'unconfigured'
+        assert process.poll() is None
+        assert 'configure failed' in read_log('detector_lc')
+
+        (result,) = tester.set_parameters('skd_detector_lc', featnet_weights=str(weights))
+        assert result.successful, result.reason
+        assert lifecycle.change('configure')
+        assert lifecycle.state() == 'inactive'
+        stamp = probe.publish(cloud(scans[0][0]))
+        assert probe.wait_output(stamp, timeout=3.0) is None  # inactive: no output
+
+        assert lifecycle.change('activate')
+        assert lifecycle.state() == 'active'
+        # The subscription may need a moment to match: publish until the first output.
+        deadline = time.monotonic() + SCAN_TIMEOUT_S
+        output = None
+        while output is None and time.monotonic() < deadline:
+            output = probe.wait_output(probe.publish(cloud(scans[0][0])), timeout=5.0)
+        assert output, read_log('detector_lc')
+
+        assert lifecycle.change('deactivate')
+        assert lifecycle.state() == 'inactive'
+        stamp = probe.publish(cloud(scans[1][0]))
+        assert probe.wait_output(stamp, timeout=3.0) is None
+
+        assert lifecycle.change('cleanup')
+        assert lifecycle.state() == 'unconfigured'
+        assert lifecycle.change('configure')  # configurable again after cleanup
+
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=20) == 0
+    log = read_log('detector_lc')
+    assert 'Traceback' not in log, log
