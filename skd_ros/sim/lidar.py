@@ -5,6 +5,11 @@ A scan is a structured array with fields x, y, z, intensity (float32), ring (uin
 ring by ring from the top beam down and, within a ring, by firing time, as KITTI stores scans.
 With motion distortion each column is cast from the pose at its own firing time and reported in
 that pose's frame, as a real spinning sensor does (points are not de-skewed).
+
+Intensity: albedo * (1 - DIFFUSE_WEIGHT + DIFFUSE_WEIGHT * |cos(incidence)|), plus noise,
+clipped to [0, 1] and rounded to 0.01 like KITTI's reflectance. A return is kept if its range
+is within the sensor's limits, at most max_range * sqrt(albedo / full_range_albedo), and it is
+not dropped at random.
 """
 
 from dataclasses import dataclass
@@ -15,6 +20,7 @@ import open3d as o3d
 from skd_ros.sim.mesh import Mesh
 from skd_ros.sim.sensor import SensorModel, directions
 
+DIFFUSE_WEIGHT = 0.4
 POINT_DTYPE = np.dtype(
     [
         ('x', np.float32),
@@ -85,11 +91,13 @@ class LidarSimulator:
         normal = hit['primitive_normals'].numpy().astype(np.float64)
         if s.range_noise_m > 0.0:
             rng_m = rng_m + rng.normal(0.0, s.range_noise_m, rng_m.shape)
-        keep = np.isfinite(rng_m) & (rng_m >= s.min_range_m) & (rng_m <= s.max_range_m)
+        albedo = self.mesh.albedo[np.where(np.isfinite(rng_m), prim, 0)]
+        reach = s.max_range_m * np.sqrt(np.minimum(albedo / s.full_range_albedo, 1.0))
+        keep = np.isfinite(rng_m) & (rng_m >= s.min_range_m) & (rng_m <= reach)
         if s.dropout > 0.0:
             keep &= rng.random(rng_m.shape) >= s.dropout
         cos = np.abs((normal * world_dirs.reshape(-1, 3)).sum(-1))
-        intensity = self.mesh.albedo[np.where(keep, prim, 0)] * cos
+        intensity = albedo * (1.0 - DIFFUSE_WEIGHT + DIFFUSE_WEIGHT * cos)
         if s.intensity_noise > 0.0:
             intensity = intensity + rng.normal(0.0, s.intensity_noise, intensity.shape)
         intensity = np.round(np.clip(intensity, 0.0, 1.0), 2)  # KITTI stores 0.01 steps

@@ -62,6 +62,10 @@ def prepare_output(path: Path, fmt: str, overwrite: bool) -> None:
             (path / name).unlink(missing_ok=True)
         for old in (path / 'velodyne').glob('*.bin'):
             old.unlink()
+    elif not (path / 'metadata.yaml').is_file():
+        raise OutputExistsError(
+            path, 'is not a rosbag2 folder (no metadata.yaml); not deleting it'
+        )
 
 
 def write_kitti(

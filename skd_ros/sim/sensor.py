@@ -22,7 +22,9 @@ class SensorModel:
     range_noise_m: std of Gaussian range noise. angle_noise_deg: std of the per-ray pointing
     error (the beam is cast slightly off its nominal direction, the point reported along the
     nominal one, as a real sensor does). dropout: probability that a return is lost.
-    intensity_noise: std of additive intensity noise; intensity = albedo * |cos(incidence)|.
+    intensity_noise: std of additive intensity noise (see `lidar` for the intensity model).
+    full_range_albedo: surfaces this bright are seen out to max_range_m; darker ones only to
+    max_range_m * sqrt(albedo / full_range_albedo) (returned power falls as 1 / range^2).
     """
 
     name: str
@@ -36,6 +38,7 @@ class SensorModel:
     angle_noise_deg: float
     dropout: float
     intensity_noise: float
+    full_range_albedo: float
 
     def __post_init__(self) -> None:
         if len(self.elevations_deg) < 1:
@@ -51,6 +54,7 @@ class SensorModel:
         check_range(f'sensor {self.name}: angle_noise_deg', self.angle_noise_deg, 0.0, 5.0)
         check_range(f'sensor {self.name}: dropout', self.dropout, 0.0, 1.0)
         check_range(f'sensor {self.name}: intensity_noise', self.intensity_noise, 0.0, 1.0)
+        check_range(f'sensor {self.name}: full_range_albedo', self.full_range_albedo, 0.01, 1.0)
 
     @property
     def n_beams(self) -> int:
@@ -86,7 +90,7 @@ def directions(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
 
 # Velodyne HDL-64E S2 as KITTI records it: the upper block of 32 lasers spans +2.0 to -8.33 deg
 # (~1/3 deg apart), the lower block -8.83 to -24.9 deg (~1/2 deg apart); 0.1728 deg azimuth step
-# at 10 Hz; the sensor sits 1.73 m above the road.
+# at 10 Hz; the sensor sits 1.73 m above the road; 120 m range at 80 % reflectivity.
 _HDL64 = SensorModel(
     name='hdl64',
     elevations_deg=tuple(
@@ -101,6 +105,7 @@ _HDL64 = SensorModel(
     angle_noise_deg=0.01,
     dropout=0.02,
     intensity_noise=0.03,
+    full_range_albedo=0.8,
 )
 
 # Ouster OS1-128: 128 beams uniformly over +-22.5 deg, 2048 columns at 10 Hz.
@@ -116,6 +121,7 @@ _OS1_128 = SensorModel(
     angle_noise_deg=0.01,
     dropout=0.02,
     intensity_noise=0.03,
+    full_range_albedo=0.8,
 )
 
 # Velodyne HDL-32E: 32 beams from +10.67 to -30.67 deg (1.33 deg apart), 0.16 deg at 10 Hz.
@@ -131,6 +137,7 @@ _HDL32 = SensorModel(
     angle_noise_deg=0.01,
     dropout=0.02,
     intensity_noise=0.03,
+    full_range_albedo=0.8,
 )
 
 _PRESETS = {s.name: s for s in (_HDL64, _OS1_128, _HDL32)}

@@ -46,8 +46,9 @@ class Sequence:
         )  # fmt: skip
         self.times = np.arange(config.n_scans) * period
         world_poses = self.trajectory.pose_at(self.times)
-        self._origin = np.linalg.inv(world_poses[0])
-        self.poses = self._origin @ world_poses  # (N, 4, 4), poses[0] == identity
+        origin = np.linalg.inv(world_poses[0])
+        self.poses = origin @ world_poses  # (N, 4, 4)
+        self.poses[0] = np.eye(4)  # exactly, not up to rounding
         self.simulator = LidarSimulator(self.world.mesh, self.sensor)
 
     def __len__(self) -> int:

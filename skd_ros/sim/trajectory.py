@@ -73,6 +73,13 @@ def make_trajectory(
     lo, hi = world.cruise_speed_ms
     nodes = _route(world, rng, min_length=duration_s * hi + 100.0)
     xy, heading, curvature, segment = _path(world, nodes, rng)
+    start = int(rng.uniform(0.3, 0.7) * np.count_nonzero(segment == 0))  # start mid-block
+    xy, heading, curvature, segment = (
+        xy[start:],
+        heading[start:],
+        curvature[start:],
+        segment[start:],
+    )
     cruise = rng.uniform(lo, hi, segment.max() + 1)[segment]
     limit = np.minimum(cruise, np.sqrt(_LATERAL_ACCEL / np.maximum(np.abs(curvature), 1e-9)))
     speed = limit.copy()
@@ -128,7 +135,8 @@ def _path(world: World, nodes, rng):
         if np.allclose(dirs[k - 1], dirs[k]):
             continue
         corners.append(points[k] + right[k - 1] + right[k])
-        turns.append(float(np.cross(dirs[k - 1], dirs[k])))  # +1 left, -1 right
+        a, b = dirs[k - 1], dirs[k]
+        turns.append(float(a[0] * b[1] - a[1] * b[0]))  # +1 left, -1 right
     corners.append(points[-1] + right[-1])
     corners = np.array(corners)
     xy, heading, curvature, segment = [], [], [], []

@@ -10,6 +10,7 @@ Driving happens on the inner roads (not the outermost ring), so the sensor alway
 block's worth of scenery beyond the route.
 """
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,9 +51,9 @@ _STYLES = {
         building_height_m=(8.0, 30.0),
         building_depth_m=(10.0, 18.0),
         frontage_m=(12.0, 30.0),
-        street_tree_prob=0.5,
+        street_tree_prob=0.6,
         light_spacing_m=30.0,
-        parked_car_prob=0.6,
+        parked_car_prob=0.75,
         cruise_speed_ms=(8.0, 12.0),
     ),
     'suburban': _Style(
@@ -133,9 +134,17 @@ def _terrain(waves: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (a * np.sin(arg)).sum(0).reshape(np.shape(x))
 
 
+@functools.lru_cache(maxsize=8)
 def make_world(config: WorldConfig) -> World:
-    """Generate the world described by `config` (deterministic in config.seed)."""
-    return _Generator(config).run()
+    """Generate the world described by `config` (deterministic in config.seed).
+
+    The last few worlds are cached (they take about a second to build and are immutable: their
+    arrays are read-only), so sequences and pair samplers on the same world share one.
+    """
+    world = _Generator(config).run()
+    for array in (*vars(world.mesh).values(), world.road_x, world.road_y, world.terrain_waves):
+        array.flags.writeable = False
+    return world
 
 
 class _Generator:
@@ -264,9 +273,9 @@ class _Generator:
         walk = self._is_road(centroid[:, 0], centroid[:, 1], extra=sw) & ~road
         albedo = self.rng.uniform(-0.04, 0.04, len(tris)).astype(np.float32)
         for mask, label, base in (
-            (road, Label.ROAD, 0.22),
+            (road, Label.ROAD, 0.28),
             (walk, Label.SIDEWALK, 0.33),
-            (~road & ~walk, Label.TERRAIN, 0.42),
+            (~road & ~walk, Label.TERRAIN, 0.4),
         ):
             self.mesh.add(vertices, tris[mask], label, base + albedo[mask])
 

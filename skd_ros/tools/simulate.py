@@ -1,0 +1,66 @@
+"""skd_simulate: write a simulated LiDAR drive as a KITTI folder or a rosbag2 (mcap, sqlite3).
+
+skd_simulate --out DIR --scans 100 --seed 0 --sensor hdl64 --world urban --format kitti
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from skd_ros.sim.config import SENSOR_NAMES, WORLD_STYLES, SequenceConfig, SimConfigError
+from skd_ros.sim.output import prepare_output, write_bag, write_kitti
+from skd_ros.sim.sequence import Sequence
+
+FORMATS = ('kitti', 'mcap', 'sqlite3')
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse the command line (choices are validated here, numbers by SequenceConfig)."""
+    p = argparse.ArgumentParser(prog='skd_simulate', description=__doc__.splitlines()[0])
+    p.add_argument('--out', type=Path, required=True, help='output folder (KITTI or rosbag2)')
+    p.add_argument('--scans', type=int, default=100, help='number of scans (default 100)')
+    p.add_argument('--seed', type=int, default=0, help='world, route and noise seed')
+    p.add_argument('--sensor', default='hdl64', choices=SENSOR_NAMES)
+    p.add_argument('--world', default='urban', choices=WORLD_STYLES)
+    p.add_argument('--format', default='kitti', choices=FORMATS)
+    p.add_argument('--overwrite', action='store_true', help='replace an existing output')
+    p.add_argument('--no-noise', action='store_true', help='exact geometry: no noise, dropouts')
+    p.add_argument('--motion-distortion', action='store_true', help='cast columns while moving')
+    p.add_argument('--azimuth-steps', type=int, help="override the sensor's columns per turn")
+    p.add_argument('--topic', default='/points', help='bag: PointCloud2 topic')
+    p.add_argument('--odom-topic', default='/ground_truth/odom', help='bag: Odometry topic')
+    p.add_argument('--frame-id', default='lidar', help='bag: sensor frame id')
+    p.add_argument('--world-frame', default='map', help='bag: frame id of the poses')
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; return the exit code (errors are printed, not raised)."""
+    args = parse_args(argv)
+    try:
+        config = SequenceConfig(
+            seed=args.seed, n_scans=args.scans, sensor=args.sensor, world=args.world,
+            noise=not args.no_noise, motion_distortion=args.motion_distortion,
+            azimuth_steps=args.azimuth_steps,
+        )  # fmt: skip
+        prepare_output(args.out, args.format, args.overwrite)
+    except (SimConfigError, FileExistsError) as error:
+        print(f'skd_simulate: error: {error}', file=sys.stderr)
+        return 2
+    sequence = Sequence(config)
+    with tqdm(total=len(sequence), unit='scan', desc=f'{args.format} {args.out}') as bar:
+        if args.format == 'kitti':
+            write_kitti(sequence, args.out, config, on_frame=lambda _: bar.update())
+        else:
+            write_bag(
+                sequence, args.out, args.format, topic=args.topic, odom_topic=args.odom_topic,
+                frame_id=args.frame_id, world_frame=args.world_frame, overwrite=args.overwrite,
+                on_frame=lambda _: bar.update(),
+            )  # fmt: skip
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
