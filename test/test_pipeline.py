@@ -192,18 +192,16 @@ def test_pipeline_end_to_end_on_a_kitti_scan(shipped_pipeline):
     assert np.abs(points[result.index] - result.xyz).max() <= 0.2 * np.sqrt(3)
 
 
-def test_shipped_featnet_registers_two_kitti_scans(shipped_pipeline):
-    data = shared_data('kitti00')
-    lines = (data / 'pairs_refined.txt').read_text().splitlines()
-    first = next(line.split() for line in lines if not line.startswith('#'))
-    i, j = int(first[0]), int(first[1])
-    truth = np.eye(4)
-    truth[:3] = np.array(first[2:], dtype=np.float64).reshape(3, 4)
-    target = shipped_pipeline.run(read_bin(data / f'{i:06d}.bin', 'kitti')[0])
-    source = shipped_pipeline.run(read_bin(data / f'{j:06d}.bin', 'kitti')[0])
+def test_shipped_featnet_registers_a_yawed_kitti_pair(shipped_pipeline):
+    # Pair (0, 1) with its source turned by 229 deg (yaw seed 0): an untrained network and the
+    # orientation-free stage-1 checkpoint both fail here (RTE > 10 m); trained weights must not.
+    pair = load_pairs(shared_data('kitti00'), yaw_seed=0)[0]
+    assert abs(np.degrees(pair.yaw_rad) - 229) < 1
+    target = shipped_pipeline.run(pair.target)
+    source = shipped_pipeline.run(pair.source)
     result = register(source.xyz, source.descriptor, target.xyz, target.descriptor,
                       RansacConfig())  # fmt: skip
-    errors = pose_errors(result.transform, truth)
+    errors = pose_errors(result.transform, pair.T_target_source)
     assert errors.rte_m <= 2.0 and errors.rre_deg <= 5.0, errors
 
 
