@@ -137,6 +137,12 @@ class LifecycleClient:
         self._get = tester.node.create_client(GetState, f'/{target}/get_state')
         self._change = tester.node.create_client(ChangeState, f'/{target}/change_state')
 
+    def wait_for(self, label: str, timeout: float) -> bool:
+        """Wait until the target's services are up and it is in state ``label``."""
+        if not self._get.wait_for_service(timeout_sec=timeout):
+            return False
+        return bool(self._tester.spin_until(lambda: self.state() == label, timeout))
+
     def state(self) -> str:
         """Return the target's current state label ('unconfigured', 'inactive', 'active', ...)."""
         return self._tester.call(self._get, GetState.Request()).current_state.label

@@ -33,7 +33,7 @@ from skd_ros.cloud import create_cloud, points_from_xyz, read_points  # noqa: E4
 from skd_ros.nodes.messages import descriptor_fields, descriptors_from_cloud  # noqa: E402
 
 K = 128
-START_TIMEOUT_S = 60.0  # torch import + model load on a busy 2-core machine
+START_TIMEOUT_S = 120.0  # torch import + model load on a busy 2-core machine
 SCAN_TIMEOUT_S = 30.0
 COMMON_ARGS = ['-p', f'num_keypoints:={K}', '-p', 'num_candidates:=1024', '-p', 'max_points:=8192']
 
@@ -241,6 +241,7 @@ def test_lifecycle_through_services(tester, weights, scans):
     ]  # fmt: skip
     with node_process('skd_detector', args, 'detector_lc') as process:
         lifecycle = LifecycleClient(tester, 'skd_detector_lc')
+        assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S), read_log('detector_lc')
         probe = Probe(tester, '/lc/points', 'skd_detector_lc')
         probe.keypoints = tester.inbox(PointCloud2, '/lc/keypoints')
         probe.descriptors = tester.inbox(PointCloud2, '/lc/descriptors')
