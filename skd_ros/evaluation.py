@@ -166,8 +166,10 @@ def _evaluate_method(
     errors, rows = [], []
 
     def keypoints(points: np.ndarray) -> tuple[Keypoints, np.ndarray]:
-        found = pipeline.run(points, num_keypoints=k)
+        start = time.perf_counter()
         cloud, input_rows = pipeline.preprocess(points)
+        preprocess_ms = (time.perf_counter() - start) * 1e3
+        found = pipeline.run_preprocessed(cloud, input_rows, k, preprocess_ms)
         if method.endswith(FPFH_SUFFIX):
             start = time.perf_counter()
             position = np.full(len(points), -1, dtype=np.int64)

@@ -147,11 +147,24 @@ class Pipeline:
 
     def run(self, points: np.ndarray, num_keypoints: int | None = None) -> Keypoints:
         """Detect and describe keypoints in ``points`` (N,>=3); ``num_keypoints`` overrides K."""
-        k = self.config.num_keypoints if num_keypoints is None else num_keypoints
         start = time.perf_counter()
         cloud, rows = self.preprocess(points)
+        return self.run_preprocessed(cloud, rows, num_keypoints, _ms_since(start))
+
+    def run_preprocessed(
+        self,
+        cloud: np.ndarray,
+        rows: np.ndarray,
+        num_keypoints: int | None = None,
+        preprocess_ms: float = 0.0,
+    ) -> Keypoints:
+        """Run stages 2 and 3 on the output of ``preprocess`` (callers that need the cloud too)."""
+        k = self.config.num_keypoints if num_keypoints is None else num_keypoints
+        start = time.perf_counter()
+        cloud = np.ascontiguousarray(cloud, dtype=np.float32).reshape(-1, 3)
+        rows = np.asarray(rows, dtype=np.int64)
         tensor = torch.from_numpy(cloud).to(self.config.device)
-        timings = {'preprocess': _ms_since(start)}
+        timings = {'preprocess': preprocess_ms + _ms_since(start)}
 
         start = time.perf_counter()
         with torch.inference_mode():

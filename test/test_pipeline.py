@@ -228,7 +228,7 @@ def test_evaluate_returns_the_documented_shape(untrained_weights):
         methods=('random', 'random+fpfh'),
         num_keypoints=(64,),
         max_pairs=1,
-        pipeline=PipelineConfig(featnet_weights=untrained_weights),
+        pipeline=PipelineConfig(featnet_weights=untrained_weights, voxel_size=0.6),  # fast
     )
     results = evaluate(config, progress=False)
     assert results['pairs'] == 1 and set(results['detectors']) == {'random', 'random+fpfh'}
