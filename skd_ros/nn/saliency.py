@@ -1,0 +1,158 @@
+"""Point-cloud saliency of a descriptor network (SKD, Tinchev et al. 2021, Sec. III-A).
+
+Interpretation of ``S(P) = F_l . dF_l/dP`` for 3DFeat-Net, a per-centre network: every candidate
+point ``c_i`` is a centre with its own ball-query neighbourhood, and ``F_l(c_i)`` is the output of
+description layer ``l`` there (all samples x channels for layers 1-3, the 32 pre-normalisation
+outputs for layer 4). The contraction over the feature domain ``Omega_l`` gives
+``S = sum_w F_w dF_w/dP = d(0.5 ||F_l||^2)/dP``, an (N, 3) field, computed for all candidates at
+once from ``E = sum_i 0.5 ||F_l(c_i)||^2``:
+
+- ``mode='center'`` (default): the gradient w.r.t. each candidate's own position as the centre of
+  its neighbourhood (the offsets ``(p_k - c_i) / r``), neighbours held fixed. Because each centre
+  enters only its own term of ``E``, one backward pass gives every ``S_i``.
+- ``mode='points'``: the gradient w.r.t. the input points, each point collecting the terms of all
+  neighbourhoods it appears in (and its own as a centre), read at the candidates.
+
+Then ``s_i = -sum_j S_ij (x_ij - median_j) r_i`` with the per-axis median of the candidates and
+``r_i = ||x_i - median||``, standardised to zero mean and unit variance within the cloud. The
+ELF-3D score is ``||S_i||`` (ELF differentiates the squared feature-map norm too). The orientation
+is the 3DFeat-Net's regressed one, treated as a constant (the descriptor as the pipeline uses it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import torch
+
+from skd_ros.nn.featnet import FeatNet
+
+LAYERS = (1, 2, 3, 4)
+MODES = ('center', 'points')
+CACHE_SIZE = 32
+_cache: OrderedDict[tuple, SaliencyResult] = OrderedDict()
+
+
+@dataclass
+class SaliencyResult:
+    """Per-candidate outputs; tensors are detached, on the cloud's device.
+
+    ``initial`` {layer: (M,3)} S_i; ``score`` {layer: (M,)} standardised s_i; ``descriptor``
+    (M,D) L2-normalised; ``orientation`` (M,2).
+    """
+
+    initial: dict[int, torch.Tensor]
+    score: dict[int, torch.Tensor]
+    descriptor: torch.Tensor
+    orientation: torch.Tensor
+
+
+def check_layers(layers: tuple[int, ...], mode: str) -> None:
+    """Raise ``ValueError`` for a layer outside 1..4 or an unknown mode."""
+    if not layers or any(layer not in LAYERS for layer in layers):
+        raise ValueError(f'saliency layers must be in {LAYERS}, got {layers}')
+    if mode not in MODES:
+        raise ValueError(f'saliency mode must be one of {MODES}, got {mode!r}')
+
+
+def median_weighted_score(initial: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+    """``s_i = -sum_j S_ij (x_ij - median_j) r_i``, standardised within the cloud -> (M,)."""
+    centred = xyz - xyz.median(dim=0).values
+    radius = centred.norm(dim=1)
+    raw = -(initial * centred).sum(dim=1) * radius
+    return standardise(raw)
+
+
+def standardise(x: torch.Tensor) -> torch.Tensor:
+    """Zero mean, unit variance (a constant vector becomes zeros)."""
+    if x.numel() < 2:
+        return torch.zeros_like(x)
+    return (x - x.mean()) / x.std().clamp_min(1e-12)
+
+
+def compute_saliency(
+    model: FeatNet,
+    cloud: torch.Tensor,
+    candidates: torch.Tensor,
+    layers: tuple[int, ...] = (4,),
+    mode: str = 'center',
+    chunk: int = 2048,
+) -> SaliencyResult:
+    """Saliency of ``cloud`` (N,3) at the points ``candidates`` (M,) int64, batched.
+
+    Runs with gradients enabled even when called under ``torch.inference_mode`` (the pipeline
+    does); the cloud is cloned so that autograd may save it. One forward pass per chunk of
+    ``chunk`` centres serves every requested layer.
+    """
+    check_layers(layers, mode)
+    with torch.inference_mode(False), torch.enable_grad():
+        points = cloud.detach().clone()[None]
+        centers = points[:, candidates]
+        with torch.no_grad():
+            orientation = model.detect(points, centers)['orientation']
+        grads = {layer: [] for layer in layers}
+        point_grads = {layer: torch.zeros_like(points) for layer in layers}
+        descriptors = []
+        for start in range(0, centers.shape[1], chunk):
+            part = slice(start, start + chunk)
+            if mode == 'center':
+                support, leaf = points, centers[:, part].clone().requires_grad_(True)
+                local = leaf
+            else:
+                leaf = points.clone().requires_grad_(True)
+                support, local = leaf, leaf[:, candidates[part]]
+            out = model.describe(support, local, orientation[:, part], return_activations=True)
+            descriptors.append(out['descriptor'].detach()[0])
+            for n, layer in enumerate(layers):
+                energy = 0.5 * out['activations'][layer - 1].square().sum()
+                (grad,) = torch.autograd.grad(energy, leaf, retain_graph=n < len(layers) - 1)
+                if mode == 'center':
+                    grads[layer].append(grad[0])
+                else:
+                    point_grads[layer] += grad
+        xyz = centers[0]
+        initial = {}
+        for layer in layers:
+            if mode == 'center':
+                initial[layer] = torch.cat(grads[layer])
+            else:
+                initial[layer] = point_grads[layer][0, candidates]
+        return SaliencyResult(
+            initial=initial,
+            score={layer: median_weighted_score(initial[layer], xyz) for layer in layers},
+            descriptor=torch.cat(descriptors),
+            orientation=orientation[0],
+        )
+
+
+def _fingerprint(*tensors: torch.Tensor) -> str:
+    digest = hashlib.sha1()
+    for t in tensors:
+        digest.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def cached_saliency(
+    model: FeatNet, cloud: torch.Tensor, candidates: torch.Tensor, mode: str = 'center'
+) -> SaliencyResult:
+    """``compute_saliency`` for all four layers, memoised on (weights, cloud, candidates, mode).
+
+    Detectors that share the saliency (``saliency``, ``elf``, ``skd``, the layer sweep) and
+    repeated calls on the same cloud with another K (the evaluation) then pay for it once. The
+    last ``CACHE_SIZE`` results are kept.
+    """
+    key = (
+        mode,
+        _fingerprint(model.desc_out.linear.weight, model.desc_mlp1[0].linear.weight),
+        _fingerprint(cloud, candidates),
+    )
+    if key in _cache:
+        _cache.move_to_end(key)
+        return _cache[key]
+    result = compute_saliency(model, cloud, candidates, LAYERS, mode)
+    _cache[key] = result
+    while len(_cache) > CACHE_SIZE:
+        _cache.popitem(last=False)
+    return result

@@ -1,0 +1,170 @@
+"""Cached training pairs for SKD: per-candidate saliency, descriptors and positions, with poses.
+
+SKD is trained for a fixed 3DFeat-Net, so everything that depends only on it is computed once
+per cloud and cached under ``<cache>/<featnet sha256[:12]>/pair_NNNNN.pt`` (resumable: existing
+files are kept). Pair ``i`` is self-supervised real (even ``i``: a ``real_scans/`` scan against a
+rigidly moved (random yaw, <= 3 m shift, small roll/pitch), 80 %-resampled, jittered copy) or
+simulated (odd ``i``: ``skd_ros.sim.PairSampler``, source rotated by a random yaw). Both clouds
+go through ``Pipeline.preprocess`` (0.2 m voxel grid) and ``num_candidates`` candidates are drawn
+as the detectors draw them. Pairs with ``i % VAL_EVERY >= VAL_EVERY - 2`` (one real, one
+simulated in each block) are validation pairs.
+kitti00 is never read here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from skd_ros.detectors.base import random_subset
+from skd_ros.nn.featnet import FeatNet
+from skd_ros.nn.saliency import LAYERS, compute_saliency
+from skd_ros.nn.skd import file_sha256
+from skd_ros.pipeline import Pipeline, PipelineConfig
+from skd_ros.train.data import load_real_scans
+
+VAL_EVERY = 10
+
+
+@dataclass(frozen=True)
+class SkdDataConfig:
+    """Where the cached pairs come from and how many."""
+
+    featnet_weights: str = 'skd_ros/weights/featnet.pt'
+    real_root: str = '../shared/data/real_scans'
+    cache: str = 'build/skd_cache'
+    num_pairs: int = 48
+    num_candidates: int = 4096
+    mode: str = 'center'
+    max_shift_m: float = 3.0
+    keep_fraction: float = 0.8
+    jitter_sigma: float = 0.01
+    tilt_sigma_rad: float = 0.02
+    seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.num_pairs < 2 or self.num_candidates < 64:
+            raise ValueError(f'SkdDataConfig: need num_pairs >= 2, num_candidates >= 64: {self}')
+
+
+def cache_dir(config: SkdDataConfig) -> Path:
+    """Cache folder of the config's 3DFeat-Net (its SHA-256 prefix)."""
+    return Path(config.cache) / file_sha256(config.featnet_weights)[:12]
+
+
+def _rotation(yaw: float, roll: float, pitch: float) -> np.ndarray:
+    cy, sy, cr, sr, cp, sp = (
+        np.cos(yaw),
+        np.sin(yaw),
+        np.cos(roll),
+        np.sin(roll),
+        np.cos(pitch),
+        np.sin(pitch),
+    )
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    return rz @ ry @ rx
+
+
+def _moved_copy(scan: np.ndarray, config: SkdDataConfig, rng: np.random.Generator):
+    """Source = R (resampled, jittered scan) + t; returns (source, T_target_source)."""
+    keep = rng.random(len(scan)) < config.keep_fraction
+    noise = np.clip(rng.normal(0, config.jitter_sigma, (int(keep.sum()), 3)), -0.05, 0.05)
+    tilt = np.clip(rng.normal(0, config.tilt_sigma_rad, 2), -0.06, 0.06)
+    rotation = _rotation(rng.uniform(0, 2 * np.pi), tilt[0], tilt[1])
+    shift = np.append(rng.uniform(-1, 1, 2) * config.max_shift_m / np.sqrt(2), 0.0)
+    source = (scan[keep] + noise) @ rotation.T + shift
+    moved = np.eye(4)
+    moved[:3, :3], moved[:3, 3] = rotation, shift
+    return source.astype(np.float32), np.linalg.inv(moved)
+
+
+def _sim_pair(sampler, index: int, rng: np.random.Generator):
+    pair = sampler.pair(index)
+    yaw = np.eye(4)
+    yaw[:3, :3] = _rotation(rng.uniform(0, 2 * np.pi), 0.0, 0.0)
+    source = (pair.source @ yaw[:3, :3].T).astype(np.float32)
+    return pair.target, source, pair.T_target_source @ np.linalg.inv(yaw)
+
+
+def describe_cloud(
+    pipeline: Pipeline, model: FeatNet, points: np.ndarray, config: SkdDataConfig, seed: int
+) -> dict[str, torch.Tensor]:
+    """Candidates of one raw cloud: xyz (M,3), score (4,M) for layers 1-4, descriptor (M,D)."""
+    cloud = torch.from_numpy(pipeline.preprocess(points)[0])
+    candidates = random_subset(len(cloud), config.num_candidates, seed, 'cpu')
+    result = compute_saliency(model, cloud, candidates, LAYERS, config.mode)
+    return {
+        'xyz': cloud[candidates].clone(),
+        'score': torch.stack([result.score[layer] for layer in LAYERS]),
+        'descriptor': result.descriptor.clone(),
+    }
+
+
+def build_cache(
+    config: SkdDataConfig, worker: int = 0, workers: int = 1, progress: bool = True
+) -> Path:
+    """Compute the missing pairs ``i % workers == worker`` of the cache; return its folder."""
+    from skd_ros.sim import PairSampler, SamplerConfig  # heavy; only when building
+
+    torch.set_num_threads(config.threads)
+    out = cache_dir(config)
+    out.mkdir(parents=True, exist_ok=True)
+    pipeline = Pipeline(PipelineConfig(featnet_weights=config.featnet_weights))
+    model = pipeline.model
+    scans = load_real_scans(Path(config.real_root))
+    names = sorted(scans)
+    sampler = PairSampler(SamplerConfig(seed=config.seed, negative_min_m=None))
+    todo = [i for i in range(worker, config.num_pairs, workers)]
+    for i in tqdm(todo, disable=not progress, desc='skd cache', unit='pair'):
+        if (out / f'pair_{i:05d}.pt').is_file():
+            continue
+        rng = np.random.default_rng([config.seed, 0x5CD, i])
+        if i % 2 == 0:
+            name = names[(i // 2) % len(names)]
+            target, (source, transform) = scans[name], _moved_copy(scans[name], config, rng)
+            origin = f'real:{name}'
+        else:
+            target, source, transform = _sim_pair(sampler, i // 2, rng)
+            origin = f'sim:{i // 2}'
+        blob = {
+            'target': describe_cloud(pipeline, model, target, config, 2 * i),
+            'source': describe_cloud(pipeline, model, source, config, 2 * i + 1),
+            'T_target_source': torch.from_numpy(transform).float(),
+            'origin': origin,
+        }
+        torch.save(blob, out / f'pair_{i:05d}.pt.tmp')
+        (out / f'pair_{i:05d}.pt.tmp').replace(out / f'pair_{i:05d}.pt')
+    return out
+
+
+def load_cache(folder: Path) -> tuple[list[dict], list[dict]]:
+    """(train pairs, validation pairs) of a cache folder, in index order."""
+    files = sorted(Path(folder).glob('pair_*.pt'))
+    if not files:
+        raise FileNotFoundError(f'{folder}: no cached pairs (run skd_train skd --build-cache)')
+    train, val = [], []
+    for path in files:
+        index = int(path.stem.split('_')[1])
+        blob = torch.load(path, weights_only=True)
+        (val if index % VAL_EVERY >= VAL_EVERY - 2 else train).append(blob)
+    return train, val
+
+
+def main() -> None:
+    """Build the cache: ``python -m skd_ros.train.skd_data [N [WORKER WORKERS]]``."""
+    import sys
+
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else SkdDataConfig.num_pairs
+    worker, workers = (int(sys.argv[2]), int(sys.argv[3])) if len(sys.argv) > 3 else (0, 1)
+    print(build_cache(SkdDataConfig(num_pairs=n, threads=1), worker, workers))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,246 @@
+"""SKD training (``skd_train skd``): Phi and the context network end to end on cached pairs.
+
+Labels (Sec. III-B): a candidate is a keypoint when its descriptor nearest neighbour among the
+other cloud's candidates lies within ``radius_m`` (1 m) of its ground-truth-warped position,
+computed in both directions; with ``mutual`` the two must also be each other's nearest
+neighbours. Loss: per-point two-class softmax cross-entropy (binary, on the logit) over the
+stacked clouds, each class weighted by half the inverse of its count (balanced). The PCA stays
+as fitted; the 3DFeat-Net is fixed (its saliency and descriptors are cached). The model kept is
+the one with the best validation matching score of its own top-K (``val_k`` per cloud; the
+evaluation's metric on held-out cached pairs, never kitti00). ``layer=0`` picks the saliency
+layer with the best validation matching score of the untrained score s_i.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from tqdm import tqdm
+
+from skd_ros.nn.saliency import LAYERS
+from skd_ros.nn.skd import SkdConfig, SkdNet
+from skd_ros.nn.xconv import ContextConfig
+from skd_ros.train.context_loop import random_yaw
+from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
+
+
+@dataclass(frozen=True)
+class SkdTrainConfig:
+    """SKD training run."""
+
+    context: str = 'runs/context/context.pt'
+    out: str = 'runs/skd'
+    data: SkdDataConfig = field(default_factory=SkdDataConfig)
+    layer: int = 0  # 0: choose on the validation pairs
+    hidden: int = 64
+    use_saliency: bool = True
+    use_descriptor: bool = True
+    use_context: bool = True
+    radius_m: float = 1.0
+    mutual: bool = True
+    lr: float = 1e-3
+    context_lr: float = 1e-4
+    max_steps: int = 4000
+    max_minutes: float = 25.0
+    val_every: int = 100
+    val_k: int = 256
+    seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.layer not in (0, *LAYERS):
+            raise ValueError(f'SkdTrainConfig.layer must be 0 (auto) or in {LAYERS}: {self.layer}')
+        if self.radius_m <= 0 or self.val_k < 1:
+            raise ValueError(f'SkdTrainConfig: radius_m and val_k must be > 0: {self}')
+
+
+def _warp(xyz: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
+    return xyz @ transform[:3, :3].T + transform[:3, 3]
+
+
+def correspondence_labels(
+    pair: dict, radius_m: float = 1.0, mutual: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Boolean keypoint labels (target (Mt,), source (Ms,)) conditioned on the descriptor."""
+    target, source = pair['target'], pair['source']
+    warped = _warp(source['xyz'], pair['T_target_source'])
+    similarity = target['descriptor'] @ source['descriptor'].T
+    nn_ts, nn_st = similarity.argmax(dim=1), similarity.argmax(dim=0)
+    label_t = (target['xyz'] - warped[nn_ts]).norm(dim=1) < radius_m
+    label_s = (warped - target['xyz'][nn_st]).norm(dim=1) < radius_m
+    if mutual:
+        label_t &= nn_st[nn_ts] == torch.arange(len(nn_ts))
+        label_s &= nn_ts[nn_st] == torch.arange(len(nn_st))
+    return label_t, label_s
+
+
+def balanced_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy with each class weighted 0.5 / its count (a missing class weighs 0)."""
+    labels = labels.float()
+    pos, neg = labels.sum(), (1 - labels).sum()
+    weight = torch.where(labels > 0, 0.5 / pos.clamp_min(1), 0.5 / neg.clamp_min(1))
+    return (F.binary_cross_entropy_with_logits(logits, labels, reduction='none') * weight).sum()
+
+
+def topk_matching_score(
+    pair: dict, score_t: torch.Tensor, score_s: torch.Tensor, k: int, radius_m: float = 1.0
+) -> tuple[int, int]:
+    """(correct, anchors): top-k per cloud, descriptor NN of each target keypoint, < radius.
+
+    As the evaluation: anchors are target keypoints within 0.75 m of a warped source candidate.
+    """
+    target, source = pair['target'], pair['source']
+    kt = torch.topk(score_t, min(k, len(score_t))).indices
+    ks = torch.topk(score_s, min(k, len(score_s))).indices
+    warped = _warp(source['xyz'], pair['T_target_source'])
+    overlap = torch.cdist(target['xyz'][kt], warped).min(dim=1).values < 0.75
+    nn = (target['descriptor'][kt] @ source['descriptor'][ks].T).argmax(dim=1)
+    error = (target['xyz'][kt] - warped[ks][nn]).norm(dim=1)
+    return int(((error < radius_m) & overlap).sum()), int(overlap.sum())
+
+
+def _ratio(counts: list[tuple[int, int]]) -> float:
+    return sum(c for c, _ in counts) / max(1, sum(a for _, a in counts))
+
+
+def choose_layer(val: list[dict], k: int) -> dict[int, float]:
+    """Return the validation matching score of the untrained s_i per layer."""
+    return {
+        layer: _ratio(
+            [
+                topk_matching_score(p, p['target']['score'][n], p['source']['score'][n], k)
+                for p in val
+            ]
+        )
+        for n, layer in enumerate(LAYERS)
+    }
+
+
+def _logits(net: SkdNet, cloud: dict, layer: int, generator=None) -> torch.Tensor:
+    xyz = cloud['xyz'] if generator is None else random_yaw(cloud['xyz'], generator)
+    s = cloud['score'][layer - 1]
+    return net(xyz[None], s[None], cloud['descriptor'][None])[0]
+
+
+def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
+    """Train per ``cfg``; write ``<out>/skd.pt`` (best on validation); return ``out``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train, val = load_cache(cache_dir(cfg.data))
+    pretrained = torch.load(cfg.context, weights_only=True)
+    sha = pretrained['featnet_sha256']
+    if sha != cache_dir(cfg.data).name[:12] and not sha.startswith(cache_dir(cfg.data).name):
+        raise ValueError(f'{cfg.context}: pretrained for featnet {sha[:12]}, cache is for another')
+    sweep = choose_layer(val, cfg.val_k)
+    layer = cfg.layer or max(sweep, key=sweep.get)
+    context_cfg = pretrained['context_config']
+    context_cfg = ContextConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in context_cfg.items()}
+    )
+    net = SkdNet(
+        SkdConfig(
+            layer=layer,
+            mode=cfg.data.mode,
+            pca_dim=pretrained['pca_dim'],
+            hidden=cfg.hidden,
+            use_saliency=cfg.use_saliency,
+            use_descriptor=cfg.use_descriptor,
+            use_context=cfg.use_context,
+            context=context_cfg,
+        )
+    )
+    net.pca.load_state_dict(pretrained['pca_state'])
+    net.context.load_state_dict(pretrained['context_state'])
+    opt = torch.optim.Adam(
+        [
+            {'params': net.phi.parameters(), 'lr': cfg.lr},
+            {'params': net.context.parameters(), 'lr': cfg.context_lr},
+        ]
+    )
+    labels = [correspondence_labels(p, cfg.radius_m, cfg.mutual) for p in train]
+    positive = sum(int(a.sum() + b.sum()) for a, b in labels)
+    total = sum(len(a) + len(b) for a, b in labels)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    step, best = 0, -1.0
+    ckpt_path = out / 'checkpoint.pt'
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        net.load_state_dict(ckpt['net'])
+        opt.load_state_dict(ckpt['opt'])
+        step, best = ckpt['step'], ckpt['best']
+        generator.set_state(ckpt['generator'])
+    info = {
+        'layer': layer,
+        'layer_sweep_val_ms': sweep,
+        'train_pairs': len(train),
+        'val_pairs': len(val),
+        'positive_fraction': positive / max(1, total),
+    }
+    (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
+    log = (out / 'log.jsonl').open('a')
+    log.write(json.dumps(info) + '\n')
+    start = time.monotonic()
+    bar = tqdm(total=cfg.max_steps, initial=step, desc='skd')
+    while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
+        n = int(torch.randint(len(train), (1,), generator=generator))
+        pair, (label_t, label_s) = train[n], labels[n]
+        net.train()
+        logits = torch.cat(
+            [
+                _logits(net, pair['target'], layer, generator),
+                _logits(net, pair['source'], layer, generator),
+            ]
+        )
+        loss = balanced_bce(logits, torch.cat([label_t, label_s]))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update()
+        record = {'step': step, 'loss': float(loss), 'minutes': (time.monotonic() - start) / 60}
+        if step % cfg.val_every == 0 or step == cfg.max_steps:
+            net.eval()
+            with torch.no_grad():
+                counts = [
+                    topk_matching_score(
+                        p,
+                        _logits(net, p['target'], layer),
+                        _logits(net, p['source'], layer),
+                        cfg.val_k,
+                    )
+                    for p in val
+                ]
+            record['val_ms'] = _ratio(counts)
+            if record['val_ms'] > best:
+                best = record['val_ms']
+                net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
+            torch.save(
+                {
+                    'net': net.state_dict(),
+                    'opt': opt.state_dict(),
+                    'step': step,
+                    'best': best,
+                    'generator': generator.get_state(),
+                },
+                ckpt_path,
+            )
+        log.write(json.dumps(record) + '\n')
+        log.flush()
+    bar.close()
+    if not (out / 'skd.pt').is_file():
+        net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
+    return out
+
+
+def ablation(cfg: SkdTrainConfig, inputs: str) -> SkdTrainConfig:
+    """Config with only the inputs named in ``inputs`` (letters of 'sdc')."""
+    return replace(
+        cfg, use_saliency='s' in inputs, use_descriptor='d' in inputs, use_context='c' in inputs
+    )

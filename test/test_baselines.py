@@ -1,0 +1,109 @@
+"""ELF-3D (Kapur threshold, selection) and ISS (Open3D, index mapping) baselines."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from skd_ros.detectors.elf import ElfDetector, kapur_score_threshold, kapur_threshold
+from skd_ros.detectors.iss import IssDetector, iss_indices
+from skd_ros.nn.featnet import FeatNet
+from skd_ros.pipeline import PipelineConfig
+
+
+def _entropy_total(p: np.ndarray, t: int) -> float:
+    """Return the reference Kapur objective, written out per class."""
+    total = 0.0
+    for part in (p[: t + 1], p[t + 1 :]):
+        w = part.sum()
+        q = part[part > 0] / w
+        total += -float((q * np.log(q)).sum())
+    return total
+
+
+def test_kapur_two_blocks_splits_in_the_gap():
+    histogram = torch.zeros(256)
+    histogram[:100] = 5.0
+    histogram[150:] = 3.0
+    t = kapur_threshold(histogram)
+    assert 99 <= t < 150
+
+
+def test_kapur_matches_brute_force():
+    rng = np.random.default_rng(0)
+    histogram = rng.gamma(0.7, size=256) * (rng.random(256) < 0.8)
+    p = histogram / histogram.sum()
+    cumulative = np.cumsum(p)
+    valid = [t for t in range(255) if 1e-12 < cumulative[t] < 1 - 1e-12]
+    best = max(valid, key=lambda t: _entropy_total(p, t))
+    assert kapur_threshold(torch.from_numpy(histogram)) == best
+
+
+def test_kapur_score_threshold_keeps_the_high_mode():
+    score = torch.cat([torch.rand(900), 10 + torch.rand(100)])
+    floor = kapur_score_threshold(score)
+    assert 0.9 < floor <= 10.0  # in the gap or just inside the low mode's sparse top bin
+    assert 100 <= int((score >= floor).sum()) <= 120
+
+
+def _boxes(n: int = 4000, seed: int = 0) -> np.ndarray:
+    """Points on the surfaces of three boxes standing on a plane (corners for ISS)."""
+    rng = np.random.default_rng(seed)
+    parts = [np.c_[rng.uniform(-10, 10, (n, 2)), np.zeros(n)]]
+    for cx, cy in ((-5.0, -4.0), (0.0, 5.0), (6.0, -2.0)):
+        face = rng.integers(0, 5, n)
+        u, v = rng.uniform(-1, 1, n), rng.uniform(0, 2, n)
+        xyz = np.select(
+            [face[:, None] == k for k in range(5)],
+            [
+                np.c_[np.full(n, 1.0), u, v],
+                np.c_[np.full(n, -1.0), u, v],
+                np.c_[u, np.full(n, 1.0), v],
+                np.c_[u, np.full(n, -1.0), v],
+                np.c_[u, rng.uniform(-1, 1, n), np.full(n, 2.0)],
+            ],
+        )
+        parts.append(xyz + [cx, cy, 0.0])
+    return np.concatenate(parts).astype(np.float32)
+
+
+def test_iss_indices_are_valid_input_rows():
+    cloud = _boxes()
+    index = iss_indices(cloud)
+    assert index.size > 0
+    assert index.min() >= 0 and index.max() < len(cloud)
+    assert np.unique(index).size == index.size
+
+
+def test_iss_detector_top_k_by_lambda3():
+    cloud = torch.from_numpy(_boxes())
+    selection = IssDetector(PipelineConfig(detector='iss')).select(cloud, None, 10)
+    assert 0 < len(selection.index) <= 10
+    assert selection.index.max() < len(cloud)
+    assert torch.all(selection.score[:-1] >= selection.score[1:])
+    assert torch.all(selection.score >= 0)
+
+
+def test_elf_detector_valid_selection():
+    torch.manual_seed(0)
+    model = FeatNet().eval()
+    cloud = torch.from_numpy(_boxes(800))
+    config = PipelineConfig(detector='elf', num_candidates=500)
+    with torch.inference_mode():
+        selection = ElfDetector(config).select(cloud, model, 64)
+    assert 0 < len(selection.index) <= 64
+    assert selection.index.unique().numel() == len(selection.index)
+    assert torch.all(selection.score[:-1] >= selection.score[1:])
+    assert torch.isfinite(selection.score).all()
+
+
+def test_elf_rejects_bad_layer():
+    with pytest.raises(ValueError, match='layers'):
+        ElfDetector(PipelineConfig(detector='elf'), layer=5)
+
+
+def test_kapur_constant_scores():
+    assert math.isfinite(kapur_score_threshold(torch.ones(10)))

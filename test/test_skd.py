@@ -1,0 +1,185 @@
+"""SKD: saliency, PCA, X-Conv/context network, weights files, labels, detector end to end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import shared_data
+
+from skd_ros.datasets.kitti import read_bin
+from skd_ros.detectors.skd import SaliencyDetector
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
+from skd_ros.nn.saliency import compute_saliency, median_weighted_score
+from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, PCA, SkdConfig, SkdNet, file_sha256
+from skd_ros.nn.xconv import ContextConfig, ContextNet, XConv
+from skd_ros.pipeline import Pipeline, PipelineConfig
+from skd_ros.train.skd_loop import balanced_bce, correspondence_labels
+
+
+def _cloud(n: int = 600, seed: int = 0) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-8, 8, (n, 2)), rng.normal(0, 0.02, n)]
+    wall = np.c_[rng.uniform(-8, 8, n // 2), np.full(n // 2, 3.0), rng.uniform(0, 3, n // 2)]
+    return torch.from_numpy(np.concatenate([ground, wall]).astype(np.float32))
+
+
+@pytest.fixture(scope='module')
+def model() -> FeatNet:
+    torch.manual_seed(0)
+    return FeatNet().eval()
+
+
+@pytest.mark.parametrize('mode', ['center', 'points'])
+def test_saliency_shapes_finite_standardised(model, mode):
+    cloud = _cloud()
+    candidates = torch.arange(0, len(cloud), 3)
+    with torch.inference_mode():  # as the pipeline calls detectors
+        result = compute_saliency(model, cloud, candidates, (1, 4), mode, chunk=100)
+    m = len(candidates)
+    for layer in (1, 4):
+        assert result.initial[layer].shape == (m, 3)
+        score = result.score[layer]
+        assert score.shape == (m,) and torch.isfinite(score).all()
+        assert abs(float(score.mean())) < 1e-4 and abs(float(score.std()) - 1) < 1e-4
+        assert float(result.initial[layer].abs().sum()) > 0
+    assert result.descriptor.shape == (m, model.config.descriptor_dim)
+
+
+def test_saliency_center_gradient_matches_finite_difference(model):
+    """S_i = d(0.5 ||F_4(c_i)||^2)/dc_i: fails if the gradient is detached or wrong."""
+    net = FeatNet().double().eval()
+    net.load_state_dict(model.state_dict())
+    generator = torch.Generator().manual_seed(0)
+    for bn in (m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+        # untrained BN folds to a zero bias: the centre's own offset 0 would sit on a ReLU kink
+        bn.bias.data = 0.1 * torch.randn(bn.bias.shape, generator=generator, dtype=torch.float64)
+    cloud = _cloud().double()
+    candidates = torch.tensor([5, 100, 650])
+    result = compute_saliency(net, cloud, candidates, (4,), 'center')
+    orient = net.detect(cloud[None], cloud[candidates][None])['orientation']
+
+    def energy(centers: torch.Tensor) -> torch.Tensor:
+        out = net.describe(cloud[None], centers[None], orient, return_activations=True)
+        return 0.5 * out['activations'][3][0].square().sum(dim=-1)
+
+    eps = 1e-5
+    for axis in range(3):
+        step = torch.zeros(3, dtype=torch.float64)
+        step[axis] = eps
+        centers = cloud[candidates]
+        numeric = (energy(centers + step) - energy(centers - step)) / (2 * eps)
+        torch.testing.assert_close(result.initial[4][:, axis], numeric, rtol=1e-4, atol=1e-6)
+
+
+def test_median_weighted_score_formula():
+    xyz = torch.tensor([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 3, 0]])
+    initial = torch.tensor([[1.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0]])
+    median = xyz.median(dim=0).values  # (0, 0, 0): lower median
+    centred = xyz - median
+    raw = -(initial * centred).sum(1) * centred.norm(dim=1)  # 0, -1, 4, -9
+    expected = (raw - raw.mean()) / raw.std()
+    torch.testing.assert_close(median_weighted_score(initial, xyz), expected)
+
+
+def test_pca_explained_variance():
+    torch.manual_seed(0)
+    x = torch.randn(20000, 4) * torch.tensor([3.0, 2.0, 1.0, 0.1])
+    x = x @ torch.linalg.qr(torch.randn(4, 4))[0] + 5.0
+    pca = PCA.fit(x, 0.9)
+    ratios = np.array([9.0, 4.0, 1.0, 0.01]) / 14.01
+    assert pca.components.shape == (2, 4)
+    np.testing.assert_allclose(pca.explained_ratio.numpy(), ratios[:2], atol=0.01)
+    y = pca(x)
+    torch.testing.assert_close(y.mean(0), torch.zeros(2), atol=0.02, rtol=0)
+    torch.testing.assert_close(y.std(0), torch.ones(2), atol=0.02, rtol=0)
+
+
+def test_xconv_shapes():
+    layer = XConv(c_in=4, c_out=8, k=6, c_delta=5)
+    xyz, feats = torch.randn(2, 50, 3), torch.randn(2, 50, 4)
+    idx = torch.randint(0, 50, (2, 50, 6))
+    assert layer(xyz, feats, idx).shape == (2, 50, 8)
+    assert XConv(0, 8, 6, 5)(xyz, None, idx).shape == (2, 50, 8)
+
+
+def test_context_net_is_equivariant_to_point_order():
+    torch.manual_seed(0)
+    net = ContextNet(ContextConfig(neighbors=8)).eval()
+    xyz = torch.rand(1, 300, 3) * 10
+    perm = torch.randperm(300)
+    out = net(xyz)
+    assert out.shape == (1, 300, 2)
+    torch.testing.assert_close(net(xyz[:, perm]), out[:, perm], rtol=1e-4, atol=1e-5)
+    # but not invariant to the order of a point's neighbours: X only learns to canonicalise
+    idx = net.neighbors(xyz)
+    shuffled = torch.cat([idx[..., :1], idx[..., 1:].flip(-1)], dim=-1)
+    assert not torch.allclose(net(xyz, shuffled), out)
+
+
+def test_skd_weights_roundtrip_and_errors(tmp_path: Path):
+    featnet = tmp_path / 'featnet.pt'
+    FeatNet().save(featnet)
+    net = SkdNet(SkdConfig(pca_dim=5, layer=3))
+    path = tmp_path / 'skd.pt'
+    net.save(path, file_sha256(featnet), step=1)
+    loaded = SkdNet.load(path, featnet)
+    assert loaded.config == net.config and loaded.metadata['step'] == 1
+    other = tmp_path / 'other.pt'
+    torch.manual_seed(1)
+    FeatNet().save(other)
+    with pytest.raises(WeightsError, match='retrain SKD'):
+        SkdNet.load(path, other)
+    with pytest.warns(UserWarning, match='retrain SKD'):
+        SkdNet.load(path, other, strict_featnet=False)
+    with pytest.raises(WeightsError, match='not found'):
+        SkdNet.load(tmp_path / 'missing.pt')
+    (tmp_path / 'bad.pt').write_bytes(b'not a torch file')
+    with pytest.raises(WeightsError, match=str(tmp_path / 'bad.pt')):
+        SkdNet.load(tmp_path / 'bad.pt')
+
+
+def test_labels_and_balanced_loss():
+    torch.manual_seed(0)
+    xyz = torch.rand(200, 3) * 20
+    desc = torch.nn.functional.normalize(torch.randn(200, 32), dim=1)
+    transform = torch.eye(4)
+    transform[:3, 3] = torch.tensor([1.0, 2.0, 0.0])
+    source = {'xyz': xyz - transform[:3, 3], 'descriptor': desc}
+    swapped = {'xyz': xyz, 'descriptor': desc[torch.roll(torch.arange(200), 1)]}
+    pair = {'target': swapped, 'source': source, 'T_target_source': transform}
+    label_t, label_s = correspondence_labels(pair, 1.0, mutual=True)
+    assert not label_t.any() and not label_s.any()  # descriptors point to the wrong place
+    pair['target'] = {'xyz': xyz, 'descriptor': desc}
+    label_t, label_s = correspondence_labels(pair, 1.0, mutual=True)
+    assert label_t.all() and label_s.all()
+    labels = torch.tensor([True, False, False, False])
+    loss = balanced_bce(torch.zeros(4), labels)
+    torch.testing.assert_close(loss, torch.tensor(np.log(2.0), dtype=torch.float32))
+
+
+def test_saliency_detector_selects_top_k(model):
+    cloud = _cloud()
+    detector = SaliencyDetector(PipelineConfig(detector='featnet', num_candidates=300))
+    with torch.inference_mode():
+        selection = detector.select(cloud, model, 50)
+    assert len(selection.index) == 50 and selection.index.unique().numel() == 50
+    assert torch.all(selection.score[:-1] >= selection.score[1:])
+
+
+def test_skd_detector_on_kitti_scan_with_shipped_weights():
+    data = shared_data('kitti00')
+    if not DEFAULT_SKD_WEIGHTS.is_file():
+        pytest.fail(f'{DEFAULT_SKD_WEIGHTS}: shipped SKD weights missing')
+    net = SkdNet.load(DEFAULT_SKD_WEIGHTS)
+    assert net.metadata['featnet_sha256'] == file_sha256(DEFAULT_WEIGHTS)
+    points = read_bin(data / '000000.bin', 'kitti')[0]
+    pipeline = Pipeline(PipelineConfig(detector='skd', num_candidates=1024))
+    found = pipeline.run(points, num_keypoints=128)
+    assert len(found) == 128
+    assert np.all((found.score >= 0) & (found.score <= 1))
+    assert np.all(np.diff(found.score) <= 0)
+    assert found.index.max() < len(points) and np.unique(found.index).size == 128
+    assert np.isfinite(found.descriptor).all()
