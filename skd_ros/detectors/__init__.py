@@ -1,7 +1,8 @@
 """Keypoint detectors behind one interface (``Detector.select``) and one registry.
 
 Add a detector by writing one module with a ``Detector`` subclass and listing it in
-``DETECTORS`` (``skd``, ``elf`` and ``iss`` are planned).
+``DETECTORS``. ``saliency_l1`` .. ``saliency_l4`` are the saliency ablation at a fixed layer
+(the layer sweep).
 """
 
 from __future__ import annotations
@@ -9,8 +10,16 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from skd_ros.detectors.base import Detector, Selection
+from skd_ros.detectors.elf import ElfDetector
 from skd_ros.detectors.featnet import FeatNetDetector
+from skd_ros.detectors.iss import IssDetector
 from skd_ros.detectors.random import RandomDetector
+from skd_ros.detectors.skd import (
+    SALIENCY_LAYER_DETECTORS,
+    SaliencyDetector,
+    SkdDetector,
+    SkdNmsDetector,
+)
 
 if TYPE_CHECKING:
     from skd_ros.pipeline import PipelineConfig
@@ -18,6 +27,12 @@ if TYPE_CHECKING:
 DETECTORS: dict[str, type[Detector]] = {
     FeatNetDetector.name: FeatNetDetector,
     RandomDetector.name: RandomDetector,
+    SkdDetector.name: SkdDetector,
+    SkdNmsDetector.name: SkdNmsDetector,
+    SaliencyDetector.name: SaliencyDetector,
+    ElfDetector.name: ElfDetector,
+    IssDetector.name: IssDetector,
+    **SALIENCY_LAYER_DETECTORS,
 }
 
 
