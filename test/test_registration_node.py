@@ -168,7 +168,7 @@ def graph(tmp_path_factory):
     ]  # fmt: skip
     icp_args = [
         '-r', '__node:=skd_registration_icp', '-p', 'icp_refine:=true',
-        '-r', 'points:=/reg/points',
+        '-r', 'points:=/reg/points', '-p', 'points_qos_reliability:=reliable',
         '-r', 'skd/odometry:=/icp/odometry', '-r', 'skd/pose:=/icp/pose',
         '-r', 'skd/relative_pose:=/icp/relative_pose',
     ]  # fmt: skip
@@ -257,7 +257,7 @@ def test_odometry_follows_the_simulated_drive(graph):
         np.testing.assert_allclose(
             _matrix(relative.pose), np.linalg.inv(poses[-2][0]) @ poses[-1][0], atol=1e-6
         )
-        status = _registration_status(graph, (50 + k, 1000))
+        status = tester.spin_until(lambda k=k: _registration_status(graph, (50 + k, 1000)), 10.0)
         assert status is not None and status.level == status.OK, status
         keys = {v.key for v in status.values}
         assert {'inliers', 'inlier_ratio', 'iterations', 'ransac_time_ms'} <= keys
@@ -267,9 +267,10 @@ def test_odometry_follows_the_simulated_drive(graph):
     print(f'after 5 scans ({travelled:.2f} m): RANSAC + ICP {pose_errors(refined, truth)}')
     # ... the RANSAC-only chain stays within half the distance travelled (a frozen pose fails),
     assert pose_errors(ransac, truth).rte_m < 0.5 * travelled
-    # ... and with ICP on the raw clouds, 5 scans later it is within 0.5 m and 1 deg.
+    # ... and with ICP on the raw clouds, 5 scans later it is within 0.25 m and 0.5 deg
+    # (measured: 0.06 m, 0.14 deg; docs/results/nodes.md).
     errors = pose_errors(refined, truth)
-    assert errors.rte_m < 0.5 and errors.rre_deg < 1.0, errors
+    assert errors.rte_m < 0.25 and errors.rre_deg < 0.5, errors
     assert '/tf disabled' in ros.read_log('registration')
 
     # A cloud that cannot register: warned, predicted by constant velocity, chain intact.
@@ -293,3 +294,15 @@ def test_odometry_follows_the_simulated_drive(graph):
     assert status.level == status.OK, status
     assert graph['process'].poll() is None
     assert 'registration failed' in ros.read_log('registration')
+
+
+def test_runtime_parameters_are_validated(graph):
+    tester = graph['tester']
+    (result,) = tester.set_parameters('skd_registration', on_failure='guess')
+    assert not result.successful and 'on_failure' in result.reason
+    (result,) = tester.set_parameters('skd_registration', inlier_threshold=-1.0)
+    assert not result.successful and 'inlier_threshold' in result.reason
+    (result,) = tester.set_parameters('skd_registration', icp_refine=True)  # read-only
+    assert not result.successful
+    results = tester.set_parameters('skd_registration', on_failure='hold', min_inliers=12)
+    assert all(r.successful for r in results), results

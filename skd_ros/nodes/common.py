@@ -108,6 +108,12 @@ class ScanStats:
         return counts, statistics.median(latencies) if latencies else None
 
 
+def check_reliability(name: str, value: str) -> None:
+    """Raise ValueError unless ``value`` names a reliability of :data:`RELIABILITY`."""
+    if value not in RELIABILITY:
+        raise ValueError(f'{name}={value!r}: use one of {sorted(RELIABILITY)}')
+
+
 def input_qos(reliability: str, depth: int) -> QoSProfile:
     """QoS of an input subscription: keep-last ``depth``, volatile, the given reliability."""
     return QoSProfile(

@@ -40,6 +40,7 @@ from skd_ros.detectors import available_detectors
 from skd_ros.nodes.common import (
     ScanStats,
     Worker,
+    check_reliability,
     diagnostic_array,
     input_qos,
     monotonic_ms,
@@ -183,12 +184,6 @@ class DetectorNode(LifecycleNode):
                 self._config_from(changes)
             except ConfigError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
-        reliability = [p.value for p in parameters if p.name == 'qos_reliability']
-        if reliability and reliability[0] not in ('best_effort', 'reliable'):
-            return SetParametersResult(
-                successful=False,
-                reason=f"qos_reliability={reliability[0]!r}: use 'best_effort' or 'reliable'",
-            )
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> None:
@@ -207,6 +202,7 @@ class DetectorNode(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Validate the parameters, load the model and create the publishers."""
         try:
+            check_reliability('qos_reliability', self.get_parameter('qos_reliability').value)
             config = self._config_from({})
             pipeline = Pipeline(config)
         except Exception as exc:  # noqa: BLE001 - any load failure must be a FAILURE, logged

@@ -45,7 +45,7 @@ class OdometryConfig:
     keyframe_angle_deg: float = 10.0
     icp_refine: bool = False
     icp_max_distance: float = 1.0
-    icp_voxel_size: float = 0.5
+    icp_voxel_size: float = 0.3
 
     def validate(self) -> None:
         """Raise OdometryConfigError naming the first bad field."""

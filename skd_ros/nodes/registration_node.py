@@ -34,6 +34,7 @@ from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.nodes.common import (
     ScanStats,
     Worker,
+    check_reliability,
     diagnostic_array,
     input_qos,
     monotonic_ms,
@@ -107,10 +108,14 @@ class RegistrationNode(LifecycleNode):
         strings = {
             'odom_frame': ('odom', 'frame of the published poses'),
             'base_frame': ('', 'child frame of the odometry; empty: the input frame'),
-            'qos_reliability': ('reliable', "input QoS: 'reliable' or 'best_effort'"),
+            'qos_reliability': ('reliable', "descriptors QoS: 'reliable' or 'best_effort'"),
+            'points_qos_reliability': (
+                'best_effort',
+                "raw points QoS (icp_refine): 'best_effort' (sensor data) or 'reliable'",
+            ),
         }
         for name, (value, description) in strings.items():
-            read_only = name == 'qos_reliability'
+            read_only = name.endswith('qos_reliability')
             self.declare_parameter(
                 name, value, ParameterDescriptor(description=description, read_only=read_only)
             )
@@ -153,9 +158,11 @@ class RegistrationNode(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Validate the parameters, create the chain and the publishers."""
         try:
+            for name in ('qos_reliability', 'points_qos_reliability'):
+                check_reliability(name, self.get_parameter(name).value)
             config = self._config_from({})
             self._chain = OdometryChain(config)
-        except OdometryConfigError as exc:
+        except ValueError as exc:  # OdometryConfigError and bad QoS names
             self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
         self._config = config
@@ -193,7 +200,10 @@ class RegistrationNode(LifecycleNode):
             self.create_subscription(PointCloud2, 'skd/descriptors', self._on_descriptors, qos)
         ]
         if self._config.icp_refine:
-            raw_qos = input_qos('best_effort', self.get_parameter('qos_depth').value)
+            raw_qos = input_qos(
+                self.get_parameter('points_qos_reliability').value,
+                self.get_parameter('qos_depth').value,
+            )
             self._inputs.append(
                 self.create_subscription(PointCloud2, 'points', self._on_points, raw_qos)
             )
