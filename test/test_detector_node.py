@@ -9,6 +9,7 @@ from __future__ import annotations
 import array
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,6 +34,7 @@ from skd_ros.cloud import create_cloud, points_from_xyz, read_points  # noqa: E4
 from skd_ros.nodes.messages import descriptor_fields, descriptors_from_cloud  # noqa: E402
 
 K = 128
+ROS_BUILTIN = {'use_sim_time', 'start_type_description_service'}  # every rclpy node has them
 START_TIMEOUT_S = 120.0  # torch import + model load on a busy 2-core machine
 SCAN_TIMEOUT_S = 30.0
 COMMON_ARGS = ['-p', f'num_keypoints:={K}', '-p', 'num_candidates:=1024', '-p', 'max_points:=8192']
@@ -281,3 +283,19 @@ def test_lifecycle_through_services(tester, weights, scans):
         assert process.wait(timeout=20) == 0
     log = read_log('detector_lc')
     assert 'Traceback' not in log, log
+
+
+def test_config_file_matches_the_declared_defaults(tester):
+    import yaml
+
+    from skd_ros.nodes.detector_node import DetectorNode
+
+    path = Path(__file__).resolve().parents[1] / 'config' / 'detector.yaml'
+    values = yaml.safe_load(path.read_text())['skd_detector']['ros__parameters']
+    node = DetectorNode('yaml_check', context=tester.context)
+    try:
+        parameters = node.get_parameters_by_prefix('')
+        declared = {n: p.value for n, p in parameters.items() if n not in ROS_BUILTIN}
+    finally:
+        node.destroy_node()
+    assert values == declared

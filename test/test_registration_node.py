@@ -6,6 +6,8 @@ on the raw clouds) on a simulated drive with exact poses.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -112,6 +114,7 @@ def test_descriptor_layouts_round_trip():
 
 # ---------------------------------------------------------------------------- over ROS
 K = 128
+ROS_BUILTIN = {'use_sim_time', 'start_type_description_service'}  # every rclpy node has them
 SCANS = 7  # 0..5 follow the drive; a garbage cloud then scan 6 test the failure policy
 SCAN_TIMEOUT_S = 60.0
 START_TIMEOUT_S = 120.0  # torch import + model load on a busy 2-core machine
@@ -306,3 +309,19 @@ def test_runtime_parameters_are_validated(graph):
     assert not result.successful
     results = tester.set_parameters('skd_registration', on_failure='hold', min_inliers=12)
     assert all(r.successful for r in results), results
+
+
+def test_config_file_matches_the_declared_defaults(graph):
+    import yaml
+
+    from skd_ros.nodes.registration_node import RegistrationNode
+
+    path = Path(__file__).resolve().parents[1] / 'config' / 'registration.yaml'
+    values = yaml.safe_load(path.read_text())['skd_registration']['ros__parameters']
+    node = RegistrationNode('yaml_check', context=graph['tester'].context)
+    try:
+        parameters = node.get_parameters_by_prefix('')
+        declared = {n: p.value for n, p in parameters.items() if n not in ROS_BUILTIN}
+    finally:
+        node.destroy_node()
+    assert values == declared

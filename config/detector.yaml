@@ -1,0 +1,22 @@
+# skd_detector parameters (defaults). Use: ros2 run skd_ros skd_detector --ros-args
+#   --params-file config/detector.yaml -r points:=/your/lidar/points
+# Runtime changes: ros2 param set /skd_detector num_keypoints 256 (validated; applied from the
+# next scan). read-only: autostart, qos_reliability, qos_depth.
+skd_detector:
+  ros__parameters:
+    autostart: true             # configure + activate on start; false: wait for `ros2 lifecycle set`
+    detector: featnet           # one of the registered detectors (today: featnet, random)
+    num_keypoints: 512          # keypoints per scan (at most)
+    score_threshold: 0.0        # keep keypoints whose score is at least this
+    nms_radius: 0.5             # m, non-maximum suppression radius (0: off)
+    voxel_size: 0.2             # m, voxel grid before detection (0: off)
+    min_range: 0.0              # m
+    max_range: 80.0             # m
+    max_points: 32768           # random subsample after voxelisation
+    num_candidates: 8192        # points scored per scan
+    device: cpu                 # cpu | cuda | cuda:N
+    featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt
+    seed: 0
+    frame_id: ''                # empty: copy the input frame
+    qos_reliability: best_effort  # input: best_effort (sensor data) | reliable
+    qos_depth: 5
