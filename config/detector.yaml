@@ -18,5 +18,6 @@ skd_detector:
     featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt
     seed: 0
     frame_id: ''                # empty: copy the input frame
+    max_input_points: 1000000   # larger clouds are randomly subsampled first (warned, counted)
     qos_reliability: best_effort  # input: best_effort (sensor data) | reliable
     qos_depth: 5

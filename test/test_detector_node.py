@@ -214,7 +214,7 @@ def test_bad_inputs_are_counted_and_survived(detector, scans):
         probe.publish(msg)
         assert probe.wait_counter(counter, before + 1) == before + 1, (name, read_log('detector'))
         assert process.poll() is None, name
-    # A 2-million-point cloud is subsampled to max_points and still gives K keypoints.
+    # A 2-million-point cloud is subsampled to max_input_points and still gives K keypoints.
     rng = np.random.default_rng(2)
     huge = points_from_xyz(rng.uniform(-60, 60, (2_000_000, 3)), intensity=np.ones(2_000_000))
     stamp = probe.publish(cloud(huge))

@@ -23,6 +23,7 @@ import dataclasses
 import threading
 from typing import Any
 
+import numpy as np
 import rclpy.parameter
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import (
@@ -61,7 +62,7 @@ COUNTERS = (
     'malformed',  # PointCloud2 that cannot be read (no x/y/z, truncated data, bad layout)
     'empty',  # no finite point left
     'nonfinite',  # scans that had NaN/inf points (those points are dropped, the scan is kept)
-    'oversize',  # scans with more than max_points points (subsampled by the pipeline)
+    'oversize',  # scans with more than max_input_points points (subsampled first)
     'few_keypoints',  # scans that gave fewer than num_keypoints keypoints
     'errors',  # unexpected exceptions while processing (logged with the reason)
     'rebuild_failures',  # runtime parameter changes whose pipeline could not be built
@@ -146,6 +147,14 @@ class DetectorNode(LifecycleNode):
             )
         self.declare_parameter(
             'frame_id', '', ParameterDescriptor(description='output frame; empty: the input frame')
+        )
+        self.declare_parameter(
+            'max_input_points',
+            1_000_000,
+            ParameterDescriptor(
+                description='randomly subsample larger input clouds first (bounds memory/time)',
+                integer_range=_int_range(1, 100_000_000),
+            ),
         )
         self.declare_parameter(
             'autostart',
@@ -333,12 +342,15 @@ class DetectorNode(LifecycleNode):
                 'empty scan (no finite point) skipped', throttle_duration_sec=WARN_THROTTLE_S
             )
             return None
-        if len(points) > self._config.max_points:
+        cap = self.get_parameter('max_input_points').value
+        if len(points) > cap:
             self._stats.count('oversize')
             self.get_logger().warning(
-                f'scan of {len(points)} points > max_points {self._config.max_points}: subsampled',
+                f'scan of {len(points)} points > max_input_points {cap}: randomly subsampled',
                 throttle_duration_sec=WARN_THROTTLE_S,
             )
+            rng = np.random.default_rng(self._config.seed)
+            points = points[np.sort(rng.choice(len(points), cap, replace=False))]
         return points
 
     def _rebuild_if_pending(self) -> None:
