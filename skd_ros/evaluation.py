@@ -1,8 +1,10 @@
 """Offline evaluation per the protocol: detectors x K over ground-truth pairs -> all metrics.
 
-``evaluate(config)`` is the one entry point (the replay CLI and the nodes call it too). For each
-pair ``i j T_i_j`` the target is scan i and the source is scan j rotated by a random yaw (fixed
-seed, ground truth updated), so the descriptors must be rotation invariant about z. Each method
+``evaluate_pairs(pairs, config)`` runs over any list of ``EvalPair`` (``skd_replay`` builds them
+from bags, KITTI folders and pose files); ``evaluate(config)`` is its kitti00 front end: pairs
+from ``load_pairs``, where for each pair ``i j T_i_j`` the target is scan i and the source is
+scan j rotated by a random yaw (fixed seed, ground truth updated), so the descriptors must be
+rotation invariant about z. Each method
 ``NAME`` runs the pipeline with detector NAME and 3DFeat-Net descriptors; ``NAME+fpfh`` keeps the
 detector's keypoints but describes them with Open3D FPFH (2 m radius) on the preprocessed cloud,
 the classical reference row. Metric definitions: ``skd_ros.metrics``.
@@ -16,7 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -38,13 +43,18 @@ from skd_ros.pipeline import ConfigError, Keypoints, Pipeline, PipelineConfig
 from skd_ros.registration import RansacConfig, pose_errors, refine_icp, register
 
 FPFH_SUFFIX = '+fpfh'
+MIN_POINTS = 3  # a pair whose preprocessed scan has fewer is skipped and counted
+TARGET_CACHE = 64  # target scans whose keypoints a worker thread keeps
+NUMERIC_COLUMNS = ('repeatability_0.5m', 'rte_m', 'rre_deg', 'rre_euler_deg', 'iterations',
+                   'inlier_ratio')  # fmt: skip
+ICP_COLUMNS = ('icp_rte_m', 'icp_rre_deg', 'icp_rre_euler_deg')
 
 
 @dataclass(frozen=True)
 class EvaluationConfig:
     """What to evaluate and how; defaults follow the protocol (METHOD.md)."""
 
-    data: str
+    data: str = ''  # kitti00-layout folder, for evaluate(); evaluate_pairs() ignores it
     methods: tuple[str, ...] = ('featnet', 'random')
     num_keypoints: tuple[int, ...] = (512,)
     pairs_file: str = 'pairs_refined.txt'
@@ -56,12 +66,14 @@ class EvaluationConfig:
     fpfh_max_nn: int = 100
     normal_radius: float = 1.0
     icp: bool = False  # also refine each RANSAC pose with point-to-plane ICP (1 m) and report it
+    workers: int = 1  # threads over pairs
 
     def validate(self) -> EvaluationConfig:
         """Raise ``ConfigError`` naming the field and the problem."""
-        pairs = Path(self.data) / self.pairs_file
-        if not pairs.is_file():
+        if self.data and not (Path(self.data) / self.pairs_file).is_file():
             raise ConfigError(f'EvaluationConfig.data={self.data!r}: no {self.pairs_file} there')
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ConfigError(f'EvaluationConfig.workers={self.workers!r}: must be an int >= 1')
         if not self.methods:
             raise ConfigError('EvaluationConfig.methods: empty; give at least one detector')
         for method in self.methods:
@@ -133,123 +145,226 @@ def fpfh_at(
 
 
 def evaluate(config: EvaluationConfig, progress: bool = True) -> dict:
-    """Run every method x K over the pairs; return the results dict (K as a string key)."""
+    """Evaluate the kitti00-layout folder ``config.data``: ``load_pairs``, ``evaluate_pairs``."""
+    if not config.data:
+        raise ConfigError('EvaluationConfig.data: empty; evaluate() needs the pairs folder')
     config.validate()
     pairs = load_pairs(config.data, config.pairs_file, config.yaw_seed)[: config.max_pairs]
-    results: dict = {'pairs': len(pairs), 'detectors': {}}
-    total = len(config.methods) * len(config.num_keypoints) * len(pairs)
-    bar = tqdm(total=total, disable=not progress, unit='pair', desc='evaluate')
+    return evaluate_pairs(pairs, config, progress=progress)
+
+
+def evaluate_pairs(
+    pairs: Sequence[EvalPair],
+    config: EvaluationConfig,
+    progress: bool = True,
+    done: Iterable[dict] = (),
+    on_row: Callable[[dict], None] | None = None,
+) -> dict:
+    """Run every method x K over ``pairs``; return the results dict (K as a string key).
+
+    One unit of work is (method, pair), all K at once (each scan is preprocessed once per
+    method); ``config.workers`` threads run units in parallel, each with its own pipelines.
+    ``done`` are rows of an earlier, interrupted run (as given to ``on_row``): their units are
+    not run again. ``on_row`` receives every new per-pair row (JSON-serialisable) as it is made.
+    Results depend only on the config and the pairs, not on the order units finish in.
+    """
+    config.validate()
+    rows = {(r['method'], r['k'], r['pair']): r for r in done}
+    units = [
+        (method, n)
+        for method in config.methods
+        for n in range(len(pairs))
+        if any((method, k, n) not in rows for k in config.num_keypoints)
+    ]
+    total = len(config.methods) * len(pairs)
+    bar = tqdm(total=total, initial=total - len(units), disable=not progress, unit='pair',
+               desc='evaluate')  # fmt: skip
+    worker = _Worker(config)
+
+    def run(unit: tuple[str, int]) -> list[dict]:
+        method, n = unit
+        return worker.pair_rows(method, n, pairs[n])
+
+    with ThreadPoolExecutor(max_workers=config.workers) as pool:
+        for new_rows in pool.map(run, units):
+            for row in new_rows:
+                rows[(row['method'], row['k'], row['pair'])] = row
+                if on_row is not None:
+                    on_row(row)
+            bar.update()
+    bar.close()
+    return summarize(list(rows.values()), config, len(pairs))
+
+
+def summarize(rows: Sequence[dict], config: EvaluationConfig, num_pairs: int) -> dict:
+    """Turn per-pair rows into the results dict; skipped pairs are counted, not averaged."""
+    by_pair = {(r['method'], r['k'], r['pair']): r for r in rows}
+    skipped = sorted({r['pair'] for r in rows if r.get('skipped')})
+    results: dict = {
+        'pairs': num_pairs - len(skipped),
+        'pairs_skipped': len(skipped),
+        'skipped': {str(n): _skip_reason(rows, n) for n in skipped},
+        'detectors': {},
+    }
     for method in config.methods:
-        pipeline = Pipeline(replace(config.pipeline, detector=_detector_of(method)))
         per_k = {}
         for k in config.num_keypoints:
-            bar.set_postfix_str(f'{method} K={k}')
-            per_k[str(k)] = _evaluate_method(config, pipeline, method, k, pairs, bar)
+            selected = [by_pair[(method, k, n)] for n in range(num_pairs) if n not in skipped]
+            per_k[str(k)] = _summarize_method(selected, config.icp)
         results['detectors'][method] = per_k
-    bar.close()
     return results
 
 
-def _evaluate_method(
-    config: EvaluationConfig,
-    pipeline: Pipeline,
-    method: str,
-    k: int,
-    pairs: list[EvalPair],
-    bar: tqdm,
-) -> dict:
-    """All metrics of one method at one K."""
-    target_cache: dict[int, tuple[Keypoints, np.ndarray]] = {}
-    stage_ms: dict[str, list[float]] = {'detect': [], 'describe': [], 'ransac': []}
-    if config.icp:
-        stage_ms['icp'] = []
-    errors, rows = [], []
+def _skip_reason(rows: Sequence[dict], n: int) -> str:
+    return next(r['skipped'] for r in rows if r['pair'] == n and r.get('skipped'))
 
-    def keypoints(points: np.ndarray) -> tuple[Keypoints, np.ndarray]:
+
+class _Worker:
+    """Per-thread pipelines and target-keypoint caches; makes the rows of one (method, pair)."""
+
+    def __init__(self, config: EvaluationConfig) -> None:
+        self.config = config
+        self.local = threading.local()
+
+    def pipeline(self, method: str) -> Pipeline:
+        pipelines = self.local.__dict__.setdefault('pipelines', {})
+        if method not in pipelines:
+            pipelines[method] = Pipeline(
+                replace(self.config.pipeline, detector=_detector_of(method))
+            )
+        return pipelines[method]
+
+    def keypoints(self, method: str, points: np.ndarray) -> tuple[dict, np.ndarray]:
+        """Keypoints at every K of one scan (preprocessed once), and the preprocessed cloud."""
+        pipeline = self.pipeline(method)
         start = time.perf_counter()
         cloud, input_rows = pipeline.preprocess(points)
         preprocess_ms = (time.perf_counter() - start) * 1e3
-        found = pipeline.run_preprocessed(cloud, input_rows, k, preprocess_ms)
-        if method.endswith(FPFH_SUFFIX):
-            start = time.perf_counter()
-            position = np.full(len(points), -1, dtype=np.int64)
-            position[input_rows] = np.arange(len(input_rows))
-            found.descriptor = fpfh_at(
-                cloud,
-                position[found.index],
-                config.fpfh_radius,
-                config.fpfh_max_nn,
-                config.normal_radius,
-            )
-            found.timings_ms['describe'] = (time.perf_counter() - start) * 1e3
-        stage_ms['detect'].append(found.timings_ms['detect'])
-        stage_ms['describe'].append(found.timings_ms['describe'])
+        found = {}
+        if len(cloud) < MIN_POINTS:
+            return found, cloud
+        for k in self.config.num_keypoints:
+            kp = pipeline.run_preprocessed(cloud, input_rows, k, preprocess_ms)
+            if method.endswith(FPFH_SUFFIX):
+                start = time.perf_counter()
+                position = np.full(len(points), -1, dtype=np.int64)
+                position[input_rows] = np.arange(len(input_rows))
+                kp.descriptor = fpfh_at(
+                    cloud,
+                    position[kp.index],
+                    self.config.fpfh_radius,
+                    self.config.fpfh_max_nn,
+                    self.config.normal_radius,
+                )
+                kp.timings_ms['describe'] = (time.perf_counter() - start) * 1e3
+            found[k] = kp
         return found, cloud
 
-    for pair in pairs:
-        if pair.i not in target_cache:
-            target_cache[pair.i] = keypoints(pair.target)
-        target, target_cloud = target_cache[pair.i]
-        source, source_cloud = keypoints(pair.source)
-        transform = pair.T_target_source
-        pair_errors = matching_errors(
+    def target(self, method: str, pair: EvalPair) -> tuple[dict, np.ndarray]:
+        cache = self.local.__dict__.setdefault('targets', {})
+        key = (method, pair.i, id(pair.target))
+        if key not in cache:
+            if len(cache) >= TARGET_CACHE:
+                cache.clear()
+            cache[key] = self.keypoints(method, pair.target)
+        return cache[key]
+
+    def pair_rows(self, method: str, n: int, pair: EvalPair) -> list[dict]:
+        """One row per K: the pair's metrics, or a skip reason when a cloud is too small."""
+        base = {'method': method, 'pair': n, 'i': pair.i, 'j': pair.j,
+                'yaw_deg': math.degrees(pair.yaw_rad)}  # fmt: skip
+        targets, target_cloud = self.target(method, pair)
+        sources, source_cloud = self.keypoints(method, pair.source)
+        for name, cloud in (('target', target_cloud), ('source', source_cloud)):
+            if len(cloud) < MIN_POINTS:
+                reason = f'{name} scan has {len(cloud)} points after preprocessing'
+                return [base | {'k': k, 'skipped': reason} for k in self.config.num_keypoints]
+        return [
+            base
+            | {'k': k}
+            | self.metrics(targets[k], sources[k], source_cloud, target_cloud, pair)
+            for k in self.config.num_keypoints
+        ]
+
+    def metrics(
+        self,
+        target: Keypoints,
+        source: Keypoints,
+        source_cloud: np.ndarray,
+        target_cloud: np.ndarray,
+        pair: EvalPair,
+    ) -> dict:
+        config, transform = self.config, pair.T_target_source
+        errors = matching_errors(
             target.xyz, target.descriptor, source.xyz, source.descriptor, source_cloud, transform
         )
-        errors.append(pair_errors)
         reg = register(source.xyz, source.descriptor, target.xyz, target.descriptor, config.ransac)
-        stage_ms['ransac'].append(reg.time_ms)
         pose = pose_errors(reg.transform, transform)
         row = {
-            'i': pair.i,
-            'j': pair.j,
-            'yaw_deg': math.degrees(pair.yaw_rad),
             'keypoints': [len(target), len(source)],
-            'matching_score_1m': matching_score(pair_errors),
-            'anchors_in_overlap': int(pair_errors.size),
+            'matching_score_1m': matching_score(errors),
+            'anchors_in_overlap': int(errors.size),
             'repeatability_0.5m': repeatability(target.xyz, source.xyz, transform),
-            'rte_m': pose.rte_m,
-            'rre_deg': pose.rre_deg,
-            'rre_euler_deg': pose.rre_euler_deg,
-            'iterations': reg.iterations,
-            'inlier_ratio': reg.inlier_ratio,
+            'rte_m': float(pose.rte_m),
+            'rre_deg': float(pose.rre_deg),
+            'rre_euler_deg': float(pose.rre_euler_deg),
+            'iterations': int(reg.iterations),
+            'inlier_ratio': float(reg.inlier_ratio),
+            'time_ms': {
+                'preprocess': source.timings_ms['preprocess'],
+                'detect': source.timings_ms['detect'],
+                'describe': source.timings_ms['describe'],
+                'ransac': reg.time_ms,
+            },
+            'matching_errors': errors.tolist(),
         }
         if config.icp:
             icp = refine_icp(source_cloud, target_cloud, reg.transform, max_distance=1.0)
-            stage_ms['icp'].append(icp.time_ms)
             refined = pose_errors(icp.transform, transform)
+            row['time_ms']['icp'] = icp.time_ms
             row |= {
-                'icp_rte_m': refined.rte_m,
-                'icp_rre_deg': refined.rre_deg,
-                'icp_rre_euler_deg': refined.rre_euler_deg,
+                'icp_rte_m': float(refined.rte_m),
+                'icp_rre_deg': float(refined.rre_deg),
+                'icp_rre_euler_deg': float(refined.rre_euler_deg),
             }
-        rows.append(row)
-        bar.update()
+        return row
 
-    pooled = np.concatenate(errors) if errors else np.zeros(0)
-    column = {key: np.array([row[key] for row in rows]) for key in rows[0]} if rows else {}
+
+def _summarize_method(rows: Sequence[dict], icp: bool) -> dict:
+    """All metrics of one method at one K from its per-pair rows (in pair order)."""
+    pooled = np.concatenate([np.zeros(0)] + [np.asarray(r['matching_errors']) for r in rows])
+    column = {key: np.array([r[key] for r in rows], dtype=float) for key in NUMERIC_COLUMNS}
+    stages = ('detect', 'describe', 'ransac') + (('icp',) if icp else ())
     summary = {
         'matching_score_1m': matching_score(pooled),
         'matching_curve': matching_curve(pooled, MATCHING_THRESHOLDS_M),
-        'repeatability_0.5m': float(np.mean(column['repeatability_0.5m'])) if rows else 0.0,
+        'repeatability_0.5m': _mean0(column['repeatability_0.5m']),
         'registration': registration_table(
-            column.get('rte_m', []),
-            column.get('rre_deg', []),
-            column.get('iterations', []),
-            column.get('inlier_ratio', []),
-            rre_euler_deg=column.get('rre_euler_deg', []),
-        ),
-        'time_ms': {stage: float(np.mean(v)) if v else 0.0 for stage, v in stage_ms.items()},
-        'per_pair': rows,
-    }
-    if config.icp and rows:
-        summary['registration_icp'] = registration_table(
-            column['icp_rte_m'],
-            column['icp_rre_deg'],
+            column['rte_m'],
+            column['rre_deg'],
             column['iterations'],
             column['inlier_ratio'],
-            rre_euler_deg=column['icp_rre_euler_deg'],
+            rre_euler_deg=column['rre_euler_deg'],
+        ),
+        'time_ms': {s: _mean0([r['time_ms'][s] for r in rows]) for s in stages},
+        'preprocess_ms': _mean0([r['time_ms']['preprocess'] for r in rows]),
+        'per_pair': [{k: v for k, v in r.items() if k != 'matching_errors'} for r in rows],
+    }
+    if icp:
+        icp_column = {key: np.array([r[key] for r in rows], dtype=float) for key in ICP_COLUMNS}
+        summary['registration_icp'] = registration_table(
+            icp_column['icp_rte_m'],
+            icp_column['icp_rre_deg'],
+            column['iterations'],
+            column['inlier_ratio'],
+            rre_euler_deg=icp_column['icp_rre_euler_deg'],
         )
     return summary
+
+
+def _mean0(values: Sequence[float] | np.ndarray) -> float:
+    """Mean, 0.0 of nothing (a method whose every pair was skipped)."""
+    return float(np.mean(values)) if len(values) else 0.0
 
 
 def format_table(results: dict) -> str:
