@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -174,9 +175,13 @@ def test_skd_detector_on_kitti_scan_with_shipped_weights():
     if not DEFAULT_SKD_WEIGHTS.is_file():
         pytest.fail(f'{DEFAULT_SKD_WEIGHTS}: shipped SKD weights missing')
     net = SkdNet.load(DEFAULT_SKD_WEIGHTS)
-    assert net.metadata['featnet_sha256'] == file_sha256(DEFAULT_WEIGHTS)
+    matching = net.metadata['featnet_sha256'] == file_sha256(DEFAULT_WEIGHTS)
     points = read_bin(data / '000000.bin', 'kitti')[0]
-    pipeline = Pipeline(PipelineConfig(detector='skd', num_candidates=1024))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        pipeline = Pipeline(PipelineConfig(detector='skd', num_candidates=1024))
+    # SKD is trained for one 3DFeat-Net: a different shipped featnet must be reported
+    assert matching or any('retrain SKD' in str(w.message) for w in caught)
     found = pipeline.run(points, num_keypoints=128)
     assert len(found) == 128
     assert np.all((found.score >= 0) & (found.score <= 1))

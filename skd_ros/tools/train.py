@@ -1,6 +1,8 @@
-"""``skd_train``: train the networks. Sub-commands: ``featnet`` (3DFeat-Net).
+"""``skd_train``: train the networks.
 
-The CLI only parses arguments into a config dataclass and calls the training function.
+Sub-commands: ``featnet`` (3DFeat-Net), ``context`` (SKD context pretraining; builds the cached
+SKD pairs first where missing) and ``skd`` (SKD end to end). The CLI only parses arguments
+into a config dataclass and calls the training function.
 """
 
 from __future__ import annotations
@@ -8,8 +10,11 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
+from skd_ros.train.context_loop import ContextTrainConfig, train_context
 from skd_ros.train.data import PairConfig
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
+from skd_ros.train.skd_data import SkdDataConfig, build_cache
+from skd_ros.train.skd_loop import SkdTrainConfig, ablation, train_skd
 
 
 def _add_featnet(sub: argparse._SubParsersAction) -> None:
@@ -71,11 +76,101 @@ def _run_featnet(args: argparse.Namespace) -> None:
     print(f'run folder: {out}')
 
 
+def _add_skd_data(ap: argparse.ArgumentParser) -> None:
+    d = SkdDataConfig()
+    ap.add_argument('--featnet', default=d.featnet_weights, help='3DFeat-Net weights to use')
+    ap.add_argument('--real-root', default=d.real_root, help='folder with manifest.tsv')
+    ap.add_argument('--cache', default=d.cache, help='cached pairs root')
+    ap.add_argument('--num-pairs', type=int, default=d.num_pairs)
+    ap.add_argument('--num-candidates', type=int, default=d.num_candidates)
+    ap.add_argument('--seed', type=int, default=d.seed)
+    ap.add_argument('--threads', type=int, default=d.threads, help='torch CPU threads')
+    ap.add_argument('--max-minutes', type=float, default=None)
+    ap.add_argument('--resume', action='store_true', help='continue from <out>/checkpoint.pt')
+
+
+def _data_config(args: argparse.Namespace) -> SkdDataConfig:
+    return SkdDataConfig(
+        featnet_weights=args.featnet,
+        real_root=args.real_root,
+        cache=args.cache,
+        num_pairs=args.num_pairs,
+        num_candidates=args.num_candidates,
+        seed=args.seed,
+        threads=args.threads,
+    )
+
+
+def _add_context(sub: argparse._SubParsersAction) -> None:
+    d = ContextTrainConfig()
+    ap = sub.add_parser('context', help='SKD context network pretraining (and the PCA)')
+    _add_skd_data(ap)
+    ap.add_argument('--out', default=d.out, help='run folder (context.pt is written there)')
+    ap.add_argument('--lr', type=float, default=d.lr)
+    ap.add_argument('--max-steps', type=int, default=d.max_steps)
+    ap.add_argument('--variance', type=float, default=d.variance, help='PCA variance kept')
+    ap.set_defaults(run=_run_context)
+
+
+def _run_context(args: argparse.Namespace) -> None:
+    data = _data_config(args)
+    build_cache(data)
+    d = ContextTrainConfig()
+    cfg = ContextTrainConfig(
+        out=args.out,
+        data=data,
+        variance=args.variance,
+        lr=args.lr,
+        max_steps=args.max_steps,
+        max_minutes=d.max_minutes if args.max_minutes is None else args.max_minutes,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    print(f'run folder: {train_context(cfg, resume=args.resume)}')
+
+
+def _add_skd(sub: argparse._SubParsersAction) -> None:
+    d = SkdTrainConfig()
+    ap = sub.add_parser('skd', help='train SKD (Phi + context) end to end on the cached pairs')
+    _add_skd_data(ap)
+    ap.add_argument('--context', default=d.context, help='context.pt of skd_train context')
+    ap.add_argument('--out', default=d.out, help='run folder (skd.pt is written there)')
+    ap.add_argument('--layer', type=int, default=d.layer, help='saliency layer, 0: auto')
+    ap.add_argument('--inputs', default='sdc', help='ablation: letters of s(aliency) d c')
+    ap.add_argument('--no-mutual', action='store_true', help='labels without the mutual check')
+    ap.add_argument('--lr', type=float, default=d.lr)
+    ap.add_argument('--context-lr', type=float, default=d.context_lr)
+    ap.add_argument('--max-steps', type=int, default=d.max_steps)
+    ap.add_argument('--val-every', type=int, default=d.val_every)
+    ap.set_defaults(run=_run_skd)
+
+
+def _run_skd(args: argparse.Namespace) -> None:
+    d = SkdTrainConfig()
+    cfg = SkdTrainConfig(
+        context=args.context,
+        out=args.out,
+        data=_data_config(args),
+        layer=args.layer,
+        mutual=not args.no_mutual,
+        lr=args.lr,
+        context_lr=args.context_lr,
+        max_steps=args.max_steps,
+        max_minutes=d.max_minutes if args.max_minutes is None else args.max_minutes,
+        val_every=args.val_every,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    print(f'run folder: {train_skd(ablation(cfg, args.inputs), resume=args.resume)}')
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``skd_train``."""
     parser = argparse.ArgumentParser(prog='skd_train', description=__doc__)
     sub = parser.add_subparsers(dest='command', required=True)
     _add_featnet(sub)
+    _add_context(sub)
+    _add_skd(sub)
     args = parser.parse_args(argv)
     args.run(args)
 
