@@ -123,23 +123,42 @@ def load_pairs(
         for index in (pair.i, pair.j):
             if index not in scans:
                 scans[index] = read_bin(data / f'{index:06d}.bin', 'kitti')[0]
-        rotation = yaw_matrix(float(yaw))
-        source = (scans[pair.j] @ rotation[:3, :3].T.astype(np.float32)).astype(np.float32)
-        transform = pair.T_i_j @ rotation.T
-        out.append(EvalPair(pair.i, pair.j, float(yaw), scans[pair.i], source, transform))
+        out.append(yawed_pair(pair.i, pair.j, scans[pair.i], scans[pair.j], pair.T_i_j, yaw))
     return out
+
+
+def yawed_pair(
+    i: int,
+    j: int,
+    target: np.ndarray,
+    source: np.ndarray,
+    T_i_j: np.ndarray,  # noqa: N803 (the transform's conventional name)
+    yaw: float,
+) -> EvalPair:
+    """Build an ``EvalPair`` whose source is ``Rz(yaw) p_j`` and truth ``T_i_j Rz^-1``."""
+    rotation = yaw_matrix(float(yaw))
+    if yaw:
+        source = (source @ rotation[:3, :3].T.astype(np.float32)).astype(np.float32)
+    return EvalPair(i, j, float(yaw), target, source, np.asarray(T_i_j) @ rotation.T)
 
 
 def fpfh_at(
     cloud: np.ndarray, index: np.ndarray, radius: float, max_nn: int, normal_radius: float
 ) -> np.ndarray:
     """Open3D FPFH (33-D, L2-normalised) of ``cloud`` points ``index``, computed on the cloud."""
+    return fpfh_features(cloud, radius, max_nn, normal_radius)[index]
+
+
+def fpfh_features(
+    cloud: np.ndarray, radius: float, max_nn: int, normal_radius: float
+) -> np.ndarray:
+    """Open3D FPFH (N,33) float32, L2-normalised, of every point of ``cloud`` (N,3)."""
     points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.astype(np.float64)))
     points.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(normal_radius, 30))
     feature = o3d.pipelines.registration.compute_fpfh_feature(
         points, o3d.geometry.KDTreeSearchParamHybrid(radius, max_nn)
     )
-    descriptor = np.asarray(feature.data).T[index]
+    descriptor = np.asarray(feature.data).T
     norm = np.linalg.norm(descriptor, axis=1, keepdims=True)
     return (descriptor / np.maximum(norm, 1e-12)).astype(np.float32)
 
@@ -243,20 +262,19 @@ class _Worker:
         found = {}
         if len(cloud) < MIN_POINTS:
             return found, cloud
+        features, fpfh_ms = None, 0.0
+        if method.endswith(FPFH_SUFFIX):  # FPFH of the whole cloud once, for every K
+            start = time.perf_counter()
+            c = self.config
+            features = fpfh_features(cloud, c.fpfh_radius, c.fpfh_max_nn, c.normal_radius)
+            fpfh_ms = (time.perf_counter() - start) * 1e3
+            position = np.full(len(points), -1, dtype=np.int64)
+            position[input_rows] = np.arange(len(input_rows))
         for k in self.config.num_keypoints:
             kp = pipeline.run_preprocessed(cloud, input_rows, k, preprocess_ms)
-            if method.endswith(FPFH_SUFFIX):
-                start = time.perf_counter()
-                position = np.full(len(points), -1, dtype=np.int64)
-                position[input_rows] = np.arange(len(input_rows))
-                kp.descriptor = fpfh_at(
-                    cloud,
-                    position[kp.index],
-                    self.config.fpfh_radius,
-                    self.config.fpfh_max_nn,
-                    self.config.normal_radius,
-                )
-                kp.timings_ms['describe'] = (time.perf_counter() - start) * 1e3
+            if features is not None:
+                kp.descriptor = features[position[kp.index]]
+                kp.timings_ms['describe'] = fpfh_ms
             found[k] = kp
         return found, cloud
 

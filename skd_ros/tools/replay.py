@@ -1,0 +1,191 @@
+"""skd_replay: evaluate detectors x K on any recorded input with ground truth, offline.
+
+    skd_replay INPUT [--topic T] [--pairs FILE | --gt-topic T | --poses FILE]
+        [--pair-mode consecutive|within:METRES|every:N] [--random-yaw]
+        [--detectors featnet,random] [--num-keypoints 128,256,512,1024] [--device cpu|cuda]
+        [--workers N] [--out DIR] [--write-bag OUT.mcap] [--resume RUN_DIR]
+
+INPUT: a rosbag2 (folder, .mcap, .db3), a ROS1 .bag, a KITTI-style folder, a 3DFeat-Net folder
+of .bin, or a folder of scans with a pairs file. Runs the node's Pipeline for every detector and
+K, plus the classical reference (default iss+fpfh: Open3D ISS keypoints, Open3D FPFH, the same
+RANSAC). Writes OUT/<timestamp>/ (results.json, summary.md, plots, config.yaml, rows.jsonl) and
+links OUT/latest to it. An interrupted run continues with --resume OUT/<timestamp>.
+Bad input is one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from skd_ros.datasets import DatasetError
+from skd_ros.detectors import UnknownDetectorError
+from skd_ros.evaluation import EvaluationConfig, evaluate_pairs
+from skd_ros.pipeline import ConfigError, PipelineConfig
+from skd_ros.registration import RansacConfig
+from skd_ros.replay import (
+    ReplayConfig,
+    ReplayError,
+    RowLog,
+    build_pairs,
+    link_latest,
+    load_config,
+    load_rows,
+    machine,
+    new_run_dir,
+    save_config,
+    write_keypoint_bag,
+)
+from skd_ros.report import write_report
+
+EXIT_BAD_INPUT = 2
+PROG = 'skd_replay'
+
+
+def parser() -> argparse.ArgumentParser:
+    """Build the command line (see the module docstring)."""
+    p = argparse.ArgumentParser(
+        prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument('input', nargs='?', help='bag, KITTI/3DFeat-Net folder, or folder of scans')
+    p.add_argument('--topic', help='PointCloud2 topic of a bag (default: the only one)')
+    truth = p.add_mutually_exclusive_group()
+    truth.add_argument('--pairs', help='pairs file: i j + row-major 3x4 T_i_j per line')
+    truth.add_argument('--gt-topic', help='pose topic of the bag (Odometry, PoseStamped, ...)')
+    truth.add_argument('--poses', help='KITTI-format poses file, sensor frame, one per scan')
+    p.add_argument('--pair-mode', default='consecutive', help='consecutive, within:M, every:N')
+    p.add_argument('--random-yaw', action='store_true', help='rotate each source by a random yaw')
+    p.add_argument('--detectors', default='featnet,random', help='comma list of detectors')
+    p.add_argument('--reference', default='iss+fpfh',
+                   help="classical reference row(s), comma list, or 'none'")  # fmt: skip
+    p.add_argument('--num-keypoints', default='128,256,512,1024', help='comma list of K')
+    p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
+    p.add_argument('--workers', type=int, default=1, help='threads over pairs')
+    p.add_argument('--seed', type=int, default=0, help='pipeline, RANSAC and yaw seed')
+    p.add_argument('--max-pairs', type=int, default=None)
+    p.add_argument('--voxel-size', type=float, default=PipelineConfig.voxel_size)
+    p.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
+    p.add_argument('--out', default='results', help='parent folder of the run folders')
+    p.add_argument('--write-bag', help='also write OUT.mcap: clouds + keypoint topics')
+    p.add_argument('--resume', help='continue the run in this folder (ignores other options)')
+    p.add_argument('--no-progress', action='store_true')
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> ReplayConfig:
+    """Build and validate the run's config from the parsed arguments."""
+    if not args.input:
+        raise ReplayError('INPUT is required (or --resume RUN_DIR)')
+    reference = [] if args.reference == 'none' else _split(args.reference)
+    methods = tuple(dict.fromkeys(_split(args.detectors) + reference))
+    try:
+        num_keypoints = tuple(int(k) for k in _split(args.num_keypoints))
+    except ValueError:
+        raise ConfigError(f'--num-keypoints {args.num_keypoints!r}: not a comma list of '
+                          'integers') from None  # fmt: skip
+    evaluation = EvaluationConfig(
+        methods=methods,
+        num_keypoints=num_keypoints,
+        pipeline=PipelineConfig(
+            device=args.device,
+            featnet_weights=args.weights,
+            voxel_size=args.voxel_size,
+            seed=args.seed,
+        ),
+        ransac=RansacConfig(seed=args.seed),
+        workers=args.workers,
+    )
+    return ReplayConfig(
+        input=args.input,
+        topic=args.topic,
+        pairs_file=args.pairs,
+        gt_topic=args.gt_topic,
+        poses_file=args.poses,
+        pair_mode=args.pair_mode,
+        random_yaw=args.random_yaw,
+        yaw_seed=args.seed,
+        max_pairs=args.max_pairs,
+        out=args.out,
+        write_bag=args.write_bag,
+        evaluation=evaluation,
+    ).validate()
+
+
+def replay(config: ReplayConfig, run: Path, progress: bool = True) -> dict:
+    """Evaluate into the run folder ``run`` (continuing its rows); return the results dict."""
+    start, cpu_start = time.perf_counter(), time.process_time()
+    loaded = build_pairs(config)
+    log = RowLog(run)
+    try:
+        results = evaluate_pairs(
+            loaded.pairs,
+            config.evaluation,
+            progress=progress,
+            done=load_rows(run, loaded.pairs),
+            on_row=log,
+        )
+    finally:
+        log.close()
+    elapsed = time.perf_counter() - start
+    scans = len({p.i for p in loaded.pairs} | {p.j for p in loaded.pairs})
+    results |= {
+        'input': config.input,
+        'dataset': Path(config.input).name,
+        'scans': loaded.num_scans,
+        'scans_without_pose': loaded.scans_without_pose,
+        'run': {
+            'elapsed_s': elapsed,
+            'cpu_s': time.process_time() - cpu_start,
+            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            'scans_per_s': scans * len(config.evaluation.methods) / elapsed,
+            **machine(),
+        },
+        'config': json.loads(json.dumps(asdict(config))),
+    }
+    (run / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
+    write_report(results, run, f'skd_replay: {config.input}')
+    if config.write_bag:
+        count = write_keypoint_bag(config, config.write_bag)
+        print(f'{PROG}: wrote {count} scans with keypoints to {config.write_bag}')
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: parse, replay, print where the results are; exit 2 on bad input."""
+    args = parser().parse_args(argv)
+    run = None
+    try:
+        if args.resume:
+            run = Path(args.resume)
+            config = load_config(run)
+            link_latest(run.resolve())
+        else:
+            config = config_from_args(args)
+            run = new_run_dir(config.out)
+            save_config(config, run)
+        results = replay(config, run, progress=not args.no_progress)
+    except (DatasetError, ConfigError, ReplayError, UnknownDetectorError, OSError) as err:
+        print(f'{PROG}: error: {err}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        where = f'; continue with --resume {run}' if run else ''
+        print(f'{PROG}: interrupted{where}', file=sys.stderr)
+        return 130
+    rate = results['run']['scans_per_s']
+    print(f'{PROG}: {results["pairs"]} pairs ({results["pairs_skipped"]} skipped), '
+          f'{rate:.2f} scans/s; results in {run}/results.json')  # fmt: skip
+    print(f'{PROG}: summary in {run}/summary.md')
+    return 0
+
+
+def _split(text: str) -> list[str]:
+    return [part.strip() for part in text.split(',') if part.strip()]
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
