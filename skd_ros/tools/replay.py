@@ -29,6 +29,7 @@ from skd_ros.evaluation import EvaluationConfig, evaluate_pairs
 from skd_ros.pipeline import ConfigError, PipelineConfig
 from skd_ros.registration import RansacConfig
 from skd_ros.replay import (
+    Loaded,
     ReplayConfig,
     ReplayError,
     RowLog,
@@ -116,10 +117,18 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
     ).validate()
 
 
-def replay(config: ReplayConfig, run: Path, progress: bool = True) -> dict:
-    """Evaluate into the run folder ``run`` (continuing its rows); return the results dict."""
-    start, cpu_start = time.perf_counter(), time.process_time()
-    loaded = build_pairs(config)
+def replay(
+    config: ReplayConfig,
+    run: Path,
+    loaded: Loaded,
+    started: tuple[float, float],
+    progress: bool = True,
+) -> dict:
+    """Evaluate ``loaded`` into the run folder ``run`` (continuing its rows); return results.
+
+    ``started``: (``perf_counter``, ``process_time``) when reading the input began.
+    """
+    start, cpu_start = started
     log = RowLog(run)
     try:
         results = evaluate_pairs(
@@ -159,16 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: parse, replay, print where the results are; exit 2 on bad input."""
     args = parser().parse_args(argv)
     run = None
+    started = (time.perf_counter(), time.process_time())
     try:
         if args.resume:
             run = Path(args.resume)
             config = load_config(run)
+            loaded = build_pairs(config)
             link_latest(run.resolve())
         else:
             config = config_from_args(args)
+            loaded = build_pairs(config)  # bad input fails here, before any folder is made
             run = new_run_dir(config.out)
             save_config(config, run)
-        results = replay(config, run, progress=not args.no_progress)
+        results = replay(config, run, loaded, started, progress=not args.no_progress)
     except (DatasetError, ConfigError, ReplayError, UnknownDetectorError, OSError) as err:
         print(f'{PROG}: error: {err}', file=sys.stderr)
         return EXIT_BAD_INPUT
