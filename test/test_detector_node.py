@@ -230,6 +230,39 @@ def test_bad_inputs_are_counted_and_survived(detector, scans):
         assert text in log, text
 
 
+def _rss_mb(pid: int) -> float:
+    """Resident memory of a process in MiB, from /proc."""
+    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024.0
+    raise AssertionError(f'no VmRSS for pid {pid}')
+
+
+def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans):
+    """Scans at 20 Hz to a slower detector: drops counted, newest processed, memory bounded."""
+    probe, process = detector
+    stamp = probe.publish(cloud(scans[0][0]))  # warm: the model has run at least once
+    assert probe.wait_output(stamp), read_log('detector')
+    received = probe.wait_counter('received', 1)
+    dropped = probe.wait_counter('dropped', 0)
+    rss_before = _rss_mb(process.pid)
+    burst = 60  # 3 s of scans at 20 Hz, each ~3 MB: an unbounded queue would hold ~180 MB
+    stamps = []
+    for i in range(burst):
+        stamps.append(probe.publish(cloud(scans[i % 2][0])))
+        probe.tester.spin_until(lambda: False, 0.05)
+    last = probe.wait_output(stamps[-1], timeout=60.0)
+    assert last, read_log('detector')  # the newest scan is always processed
+    probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up with the burst
+    new_received = probe.counter('received') - received
+    new_drops = probe.counter('dropped') - dropped
+    outputs = {stamp_of(m) for m in probe.keypoints} & set(stamps)
+    assert new_received > burst // 2, new_received  # reliable QoS: most of the burst arrives
+    assert new_drops >= 1, 'a detector slower than 20 Hz must drop scans'
+    assert len(outputs) + new_drops == new_received, (len(outputs), new_drops, new_received)
+    assert _rss_mb(process.pid) - rss_before < 150.0
+
+
 def test_lifecycle_through_services(tester, weights, scans):
     """autostart:=false; a failed configure; configure, activate, deactivate, cleanup."""
     args = [
