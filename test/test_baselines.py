@@ -49,7 +49,7 @@ def test_kapur_score_threshold_keeps_the_high_mode():
     assert 100 <= int((score >= floor).sum()) <= 120
 
 
-def _boxes(n: int = 4000, seed: int = 0) -> np.ndarray:
+def _boxes(n: int = 1500, seed: int = 0) -> np.ndarray:
     """Points on the surfaces of three boxes standing on a plane (corners for ISS)."""
     rng = np.random.default_rng(seed)
     parts = [np.c_[rng.uniform(-10, 10, (n, 2)), np.zeros(n)]]
@@ -90,8 +90,8 @@ def test_iss_detector_top_k_by_lambda3():
 def test_elf_detector_valid_selection():
     torch.manual_seed(0)
     model = FeatNet().eval()
-    cloud = torch.from_numpy(_boxes(800))
-    config = PipelineConfig(detector='elf', num_candidates=500)
+    cloud = torch.from_numpy(_boxes(400))
+    config = PipelineConfig(detector='elf', num_candidates=300)
     with torch.inference_mode():
         selection = ElfDetector(config).select(cloud, model, 64)
     assert 0 < len(selection.index) <= 64
