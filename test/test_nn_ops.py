@@ -115,3 +115,17 @@ def test_invalid_arguments_raise():
         farthest_point_sampling(pts, 11)
     with pytest.raises(ValueError, match='backend'):
         knn(pts, pts, 2, backend='faiss')
+
+
+def test_ball_query_prefix_search_matches_dense_backend_on_mixed_density():
+    # many centres (prefix searches on) over a dense blob and a sparse halo: some balls resolve
+    # in the n/4 prefix, some in n/2, the sparse ones only in the full cloud; one is empty
+    rng = np.random.default_rng(3)
+    dense = rng.normal(0.0, 0.5, (3000, 3))
+    sparse = rng.uniform(-8.0, 8.0, (1000, 3))
+    pts = torch.from_numpy(np.concatenate([dense, sparse])).float().unsqueeze(0)
+    centers = torch.cat([pts[:, ::8], torch.tensor([[[50.0, 0.0, 0.0]]])], dim=1)
+    a = ball_query(pts, centers, 1.0, 32, backend='open3d')
+    b = ball_query(pts, centers, 1.0, 32, backend='torch')
+    assert centers.shape[1] * 16 >= pts.shape[1]
+    assert torch.equal(a, b)

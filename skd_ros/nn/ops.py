@@ -20,6 +20,7 @@ import open3d as o3d
 import torch
 
 _CDIST_CHUNK_ELEMENTS = 1 << 24  # distance-matrix entries per chunk on the dense path
+_PREFIX_MIN_CENTERS_RATIO = 16  # prefix searches pay off from n/16 centres (3 trees to build)
 
 
 def group(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -91,23 +92,53 @@ def knn(
     return dist, idx
 
 
+def _ball_open3d(points, centers, radius: float, s: int, rank: torch.Tensor):
+    """Open3D path of ``_ball_single``; returns (idx (M,s) with -1 holes, in-ball counts (M,)).
+
+    The KD-trees hold the points in rank order, so a found index *is* a rank. Exact speed-up
+    for many centres: search the first n/4, then n/2 of the ranked points; a centre with >= s
+    hits in such a prefix has its s lowest-ranked in-ball points there (every point outside it
+    ranks higher), so only the sparser balls go on to the next, larger prefix.
+    """
+    n, m = points.shape[0], centers.shape[0]
+    perm = torch.empty_like(rank)
+    perm[rank] = torch.arange(n)
+    ordered, queries = _o3d(points[perm]), _o3d(centers)
+    sizes = [n // 4, n // 2, n] if m * _PREFIX_MIN_CENTERS_RATIO >= n and n // 4 >= s else [n]
+    idx = torch.full((m, s), -1, dtype=torch.int64)
+    counts = torch.zeros(m, dtype=torch.int64)
+    todo = torch.arange(m)
+    for size in sizes:
+        nns = o3d.core.nns.NearestNeighborSearch(ordered[:size])
+        nns.fixed_radius_index(radius)
+        q = queries if todo.shape[0] == m else queries[todo.numpy()]
+        found, _, splits = nns.fixed_radius_search(q, radius, sort=False)
+        found = torch.from_numpy(found.numpy()).long()
+        splits = torch.from_numpy(splits.numpy()).long()
+        cnt = splits[1:] - splits[:-1]
+        done = cnt >= s if size < n else torch.ones_like(cnt, dtype=torch.bool)
+        seg = torch.repeat_interleave(torch.arange(cnt.shape[0]), cnt)
+        keep = done[seg]
+        found, seg = found[keep], seg[keep]
+        key = seg * size + found  # unique: (centre, rank)
+        order = torch.argsort(key.int() if cnt.shape[0] * size < 2**31 else key)  # int32: faster
+        kept = torch.where(done, cnt, 0)
+        pos = torch.arange(found.shape[0]) - (torch.cumsum(kept, 0) - kept)[seg]
+        take = pos < s
+        idx[todo[seg[take]], pos[take]] = perm[found[order][take]]
+        counts[todo[done]] = cnt[done]
+        todo = todo[~done]
+        if todo.shape[0] == 0:
+            break
+    return idx, counts
+
+
 def _ball_single(points, centers, radius: float, s: int, backend: str) -> torch.Tensor:
     """First ``s`` in-ball points per centre in rank order, padded; returns idx (M,s)."""
     n, m = points.shape[0], centers.shape[0]
     rank = _order_rank(points)
     if _use_open3d(backend, points, centers):
-        nns = o3d.core.nns.NearestNeighborSearch(_o3d(points))
-        nns.fixed_radius_index(radius)
-        found, _, splits = nns.fixed_radius_search(_o3d(centers), radius, sort=False)
-        found = torch.from_numpy(found.numpy().astype(np.int64))
-        splits = torch.from_numpy(splits.numpy().astype(np.int64))
-        counts = splits[1:] - splits[:-1]
-        seg = torch.repeat_interleave(torch.arange(m), counts)
-        order = torch.argsort(seg * n + rank[found])
-        pos = torch.arange(found.shape[0]) - splits[:-1][seg]
-        take = pos < s
-        idx = torch.full((m, s), -1, dtype=torch.int64)
-        idx[seg[take], pos[take]] = found[order][take]
+        idx, counts = _ball_open3d(points, centers, radius, s, rank)
     else:
         chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, n))
         parts = []
