@@ -1,0 +1,59 @@
+"""skd_bench: every pipeline reports every stage it has, with peak memory, on the same scans."""
+
+import json
+
+import numpy as np
+import pytest
+
+from skd_ros.tools.bench import STAGES, format_report
+from skd_ros.tools.bench import main as bench_main
+
+
+def _scene(path, seed):
+    """Write a floor, two walls and poles as a KITTI .bin (N x 4 float32)."""
+    rng = np.random.default_rng(seed)
+    floor = np.c_[rng.uniform(-15, 15, (3000, 2)), rng.normal(0, 0.02, 3000)]
+    wall = np.c_[rng.uniform(-15, 15, 1500), np.full(1500, 6.0), rng.uniform(0, 3, 1500)]
+    poles = np.c_[rng.normal(0, 0.1, (600, 2)) + rng.uniform(-10, 10, (600, 2)).round(),
+                  rng.uniform(0, 4, 600)]  # fmt: skip
+    xyz = np.concatenate([floor, wall, poles]).astype(np.float32)
+    np.c_[xyz, np.zeros(len(xyz), np.float32)].astype(np.float32).tofile(path)
+    return str(path)
+
+
+@pytest.fixture(scope='module')
+def bench_results(tmp_path_factory):
+    folder = tmp_path_factory.mktemp('bench')
+    out = folder / 'bench.json'
+    args = ['--target', _scene(folder / 'a.bin', 0), '--source', _scene(folder / 'b.bin', 1),
+            '--detectors', 'random', '--num-keypoints', '64', '--repeats', '1',
+            '--scaling', 'random', '--points', '2000', '--k-sweep', '32',
+            '--json', str(out)]  # fmt: skip
+    assert bench_main(args) == 0
+    return json.loads(out.read_text())
+
+
+def test_every_pipeline_reports_its_stages_and_memory(bench_results):
+    methods = bench_results['methods']
+    assert list(methods) == ['random', 'iss+fpfh', 'fpfh']
+    for name in ('random', 'iss+fpfh'):
+        stages = methods[name]['stages']
+        assert set(STAGES) <= set(stages)
+        total = sum(stages[s]['wall_ms'] for s in STAGES)
+        assert stages['total']['wall_ms'] == pytest.approx(total)
+        assert methods[name]['peak_rss_mb'] >= methods[name]['rss_after_load_mb'] > 0
+    assert set(methods['fpfh']['stages']) >= {'preprocess', 'describe', 'ransac'}
+
+
+def test_sweeps_and_report(bench_results):
+    random = bench_results['methods']['random']
+    assert list(random['points_sweep']) == ['2000'] and list(random['k_sweep']) == [
+        '32']  # fmt: skip
+    assert 'points_sweep' not in bench_results['methods']['iss+fpfh']
+    report = format_report(bench_results)
+    assert '| iss+fpfh |' in report and 'x first' in report and 'vs input points' in report
+
+
+def test_missing_scan_is_exit_code_2(capsys):
+    assert bench_main(['--target', '/nonexistent.bin']) == 2
+    assert 'scan not found' in capsys.readouterr().err
