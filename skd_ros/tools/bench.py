@@ -112,7 +112,7 @@ def make_runner(method: str, k: int, device: str) -> Callable[[np.ndarray, np.nd
 
 
 def _fpfh_only_runner() -> Callable[[np.ndarray, np.ndarray], dict]:
-    """Open3D's classical global registration (its tutorial's pipeline, 0.2 m voxels)."""
+    """Open3D's global registration: its tutorial's pipeline and checkers, 0.2 m voxels."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -139,7 +139,9 @@ def _fpfh_only_runner() -> Callable[[np.ndarray, np.ndarray], dict]:
         _, *ms = timed(
             lambda: reg.registration_ransac_based_on_feature_matching(
                 source_cloud, target_cloud, source_feature, target_feature, False, 1.0,
-                reg.TransformationEstimationPointToPoint(False), 3, [],
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                 reg.CorrespondenceCheckerBasedOnDistance(1.0)],
                 reg.RANSACConvergenceCriteria(10_000, 0.99),
             )
         )  # fmt: skip
