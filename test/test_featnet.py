@@ -140,3 +140,30 @@ def test_shipped_weights_run_on_a_real_scan():
     same = (out['descriptor'] * rot['descriptor']).sum(-1).mean()
     unoriented = (model.describe(pts, centers, None)['descriptor'] * plain).sum(-1).mean()
     assert same > unoriented
+
+
+def test_eval_detect_blocks_match_the_plain_formula():
+    # eval detect runs the MLP in cache-sized blocks with ReLU after the max; same result as
+    # the straightforward whole-tensor formula
+    model = _trained_like(FeatNet())
+    pts = _cloud(600, seed=5)
+    centers = pts[:, :150]
+    with torch.no_grad():
+        out = model.detect(pts, centers)
+        x = model.det_mlp2(model.det_mlp1(model.neighbourhoods(pts, centers)).amax(dim=2))
+    ref = torch.nn.functional.softplus(model.attention_head(x).squeeze(-1))
+    assert torch.allclose(out['attention'], ref, atol=1e-6)
+    orient = torch.nn.functional.normalize(model.orientation_head(x), dim=-1)
+    assert torch.allclose(out['orientation'], orient, atol=1e-6)
+
+
+def test_forward_shares_one_ball_query_with_the_same_result():
+    model = _trained_like(FeatNet())
+    pts = _cloud(500, seed=6)
+    centers = pts[:, 100:160]
+    with torch.no_grad():
+        out = model(pts, centers)
+        det = model.detect(pts, centers)
+        desc = model.describe(pts, centers, det['orientation'])['descriptor']
+    assert torch.equal(out['attention'], det['attention'])
+    assert torch.equal(out['descriptor'], desc)

@@ -100,8 +100,7 @@ class FeatNet(nn.Module):
     # -- grouping ---------------------------------------------------------------------------
     def neighbourhoods(self, points: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
         """Offsets (B,M,S,3) of each centre's ball-query neighbours, divided by the radius."""
-        idx = ball_query(points, centers, self.config.radius, self.config.num_samples)
-        return self._offsets(points, centers, idx)
+        return self._offsets(points, centers, self._ball(points, centers))
 
     def _offsets(self, points: torch.Tensor, centers: torch.Tensor, idx: torch.Tensor):
         return (group(points, idx) - centers.unsqueeze(2)) / self.config.radius
@@ -114,7 +113,12 @@ class FeatNet(nn.Module):
         batch-norm statistics per chunk) or, in eval mode, of at most ``EVAL_BLOCK_CENTERS``
         so that each block's activations stay in the CPU cache (3x faster on CPU, same result).
         """
-        idx = ball_query(points, centers, self.config.radius, self.config.num_samples)
+        return self._detect(points, centers, self._ball(points, centers))
+
+    def _ball(self, points: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+        return ball_query(points, centers, self.config.radius, self.config.num_samples)
+
+    def _detect(self, points: torch.Tensor, centers: torch.Tensor, idx: torch.Tensor) -> dict:
         step = self.config.chunk_centers
         if not self.training:
             step = min(step, EVAL_BLOCK_CENTERS)
@@ -152,7 +156,12 @@ class FeatNet(nn.Module):
         four layers' outputs:
         [(B,M,S,32), (B,M,S,64), (B,M,S,128) before the max, (B,M,D) before normalising].
         """
-        x = self.neighbourhoods(points, centers)
+        return self._describe(
+            points, centers, self._ball(points, centers), orientation, return_activations
+        )
+
+    def _describe(self, points, centers, idx, orientation, return_activations: bool) -> dict:
+        x = self._offsets(points, centers, idx)
         if orientation is not None:
             cos, sin = orientation[..., :1].unsqueeze(2), orientation[..., 1:].unsqueeze(2)
             x = torch.cat(
@@ -180,9 +189,13 @@ class FeatNet(nn.Module):
         return out
 
     def forward(self, points: torch.Tensor, centers: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Detect at ``centers``, then describe there with the regressed orientation."""
-        det = self.detect(points, centers)
-        desc = self.describe(points, centers, det['orientation'])
+        """Detect at ``centers``, then describe there with the regressed orientation.
+
+        Same result as ``detect`` then ``describe``, with one ball query shared by both.
+        """
+        idx = self._ball(points, centers)
+        det = self._detect(points, centers, idx)
+        desc = self._describe(points, centers, idx, det['orientation'], False)
         return {**det, 'descriptor': desc['descriptor']}
 
     # -- weights ----------------------------------------------------------------------------

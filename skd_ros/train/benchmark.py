@@ -4,7 +4,9 @@
 
 Prints median milliseconds over ``--repeats`` for ball query, detection (at 4096 and 8192
 candidates) and description (512 keypoints), and the same MLP cost with 1x1 ``Conv2d`` layers
-(channels-first, the reference's layout) to justify the channels-last choice.
+(channels-first, the reference's layout) to justify the channels-last choice. Finally the whole
+``Pipeline.run`` (default config): median wall ms per stage and median process CPU ms per scan
+(CPU time is the steadier measure on a shared machine).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet
 from skd_ros.nn.ops import ball_query, voxel_downsample
+from skd_ros.pipeline import Pipeline
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -69,6 +72,20 @@ def main(argv: list[str] | None = None) -> None:
         orient = model.detect(pts, centers)['orientation']
         desc = _median_ms(lambda: model.describe(pts, centers, orient), args.repeats)
         print(f'describe 512 keypoints: {desc:.0f} ms')
+    _time_pipeline(np.fromfile(args.scan, dtype=np.float32).reshape(-1, 4), args.repeats)
+
+
+def _time_pipeline(scan: np.ndarray, repeats: int) -> None:
+    """Median per-stage wall ms and whole-run process CPU ms of ``Pipeline.run``."""
+    pipeline = Pipeline()
+    pipeline.run(scan)  # warm-up
+    stages, cpu = [], []
+    for _ in range(repeats):
+        start = time.process_time()
+        stages.append(pipeline.run(scan).timings_ms)
+        cpu.append(1000 * (time.process_time() - start))
+    wall = {k: round(statistics.median(t[k] for t in stages)) for k in stages[0]}
+    print(f'Pipeline.run: wall ms per stage {wall}, CPU {statistics.median(cpu):.0f} ms per scan')
 
 
 if __name__ == '__main__':
