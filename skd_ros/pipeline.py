@@ -198,10 +198,9 @@ class Pipeline:
     def _describe(self, cloud: torch.Tensor, centers: torch.Tensor) -> np.ndarray:
         if centers.shape[0] == 0 or cloud.shape[0] == 0:
             return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
-        with torch.inference_mode():
-            orientation = self.model.detect(cloud[None], centers[None])['orientation']
-            out = self.model.describe(cloud[None], centers[None], orientation)
-        return out['descriptor'][0].float().cpu().numpy()
+        with torch.inference_mode():  # forward: one ball query for orientation and descriptor
+            descriptor = self.model(cloud[None], centers[None])['descriptor']
+        return descriptor[0].float().cpu().numpy()
 
 
 def _fail(name: str, value: Any, allowed: str) -> None:
