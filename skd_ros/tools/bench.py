@@ -8,7 +8,8 @@ Pipelines: each detector + 3DFeat-Net descriptors (the node's ``Pipeline``); ``i
 ISS keypoints, Open3D FPFH of the preprocessed cloud at them, the same matching and RANSAC); and
 ``fpfh`` (FPFH only, the classical Open3D global registration: voxel grid, normals, FPFH at
 every point, ``registration_ransac_based_on_feature_matching``). Stages: preprocess, detect,
-describe, match, RANSAC; the median of ``--repeats`` runs after one warm-up, wall and CPU time
+describe, match, RANSAC; the median of ``--repeats`` runs after one warm-up (sweeps: one run each,
+in the warm process), wall and CPU time
 (``time.process_time``: the CPU may be shared; the load average is printed beside every timing).
 Each pipeline runs in its own subprocess, so its peak RSS (and CUDA peak) is its own. Scaling:
 the SKD pipeline and ``iss+fpfh`` on 10k-130k input points (scan pair merged, then subsampled) and
@@ -151,9 +152,15 @@ def _fpfh_only_runner() -> Callable[[np.ndarray, np.ndarray], dict]:
     return run
 
 
-def measure(run: Callable, target: np.ndarray, source: np.ndarray, repeats: int) -> dict:
-    """Warm up once, then the median over ``repeats`` of each stage (ms), with load averages."""
-    run(target, source)
+def measure(
+    run: Callable, target: np.ndarray, source: np.ndarray, repeats: int, warm_up: bool = True
+) -> dict:
+    """Warm up once, then the median over ``repeats`` of each stage (ms), with load averages.
+
+    The sweeps run in a process that is already warm (torch, Open3D), so they skip it.
+    """
+    if warm_up:
+        run(target, source)
     load_before = os.getloadavg()[0]
     samples = [run(target, source) for _ in range(repeats)]
     out = {}
@@ -194,13 +201,11 @@ def worker(args: argparse.Namespace) -> dict:
         for n in [int(x) for x in args.points.split(',')]:
             a = pool[rng.choice(len(pool), min(n, len(pool)), replace=False)]
             b = pool[rng.choice(len(pool), min(n, len(pool)), replace=False)]
-            result['points_sweep'][str(n)] = measure(run, a, b, max(1, args.repeats - 1))
+            result['points_sweep'][str(n)] = measure(run, a, b, 1, warm_up=False)
         result['k_sweep'] = {}
         for k in [int(x) for x in args.k_sweep.split(',')]:
             sweep_run = make_runner(args.worker, k, args.device)
-            result['k_sweep'][str(k)] = measure(
-                sweep_run, target, source, max(1, args.repeats - 1)
-            )
+            result['k_sweep'][str(k)] = measure(sweep_run, target, source, 1, warm_up=False)
     return result
 
 
