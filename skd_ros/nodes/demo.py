@@ -29,7 +29,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
 from skd_ros.cloud import create_cloud, points_from_xyz
-from skd_ros.datasets import open_dataset
+from skd_ros.datasets import DatasetError, open_dataset
 from skd_ros.datasets._geometry import invert_pose, matrix_from_pose_msg
 from skd_ros.nodes.messages import descriptors_from_cloud
 from skd_ros.registration import pose_errors
@@ -53,15 +53,21 @@ class ScanResult:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``skd_demo``."""
     parser = argparse.ArgumentParser(prog='skd_demo', description=__doc__.split('\n\n')[0])
-    parser.add_argument('data', help='KITTI-style sequence with poses (e.g. from skd_simulate)')
+    parser.add_argument('data', help='sequence with poses: KITTI-style folder or bag')
+    parser.add_argument('--gt-topic', default=None, help='pose topic of a bag (ground truth)')
     parser.add_argument('--out', default='build/demo', help='folder for the picture')
     parser.add_argument('--scans', type=int, default=None, help='use the first N scans')
     parser.add_argument('--detector', default='featnet')
     parser.add_argument('--num-keypoints', type=int, default=256)
     parser.add_argument('--num-candidates', type=int, default=2048)
     args = parser.parse_args(argv)
-    dataset = open_dataset(args.data)
-    if dataset.poses is None:
+    options = {} if args.gt_topic is None else {'pose_topic': args.gt_topic}
+    try:
+        dataset = open_dataset(args.data, **options)
+    except DatasetError as error:
+        print(f'skd_demo: {error}', file=sys.stderr)
+        return 2
+    if dataset.poses is None or not np.isfinite(dataset.poses).all():
         print(f'skd_demo: {args.data} has no ground-truth poses', file=sys.stderr)
         return 2
     count = len(dataset) if args.scans is None else min(args.scans, len(dataset))
