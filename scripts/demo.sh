@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# make demo: simulate a short HDL-64 drive (mcap), replay it with skd_replay, show where it went.
+# make demo: simulate a short HDL-64 drive (mcap), run both nodes on it over DDS (skd_demo),
+# then replay it offline with skd_replay and show where everything went.
 # Usage: scripts/demo.sh [PYTHON] [OUT_DIR]   (defaults: .venv/bin/python, build/demo)
 # Everything printed comes from the run itself; nothing here is a canned number.
 set -euo pipefail
@@ -9,11 +10,15 @@ OUT="${2:-build/demo}"
 BAG="$OUT/drive"
 
 mkdir -p "$OUT"
-echo "== 1/2 skd_simulate: 12 HDL-64 scans, seed 7 -> $BAG (mcap)"
+echo "== 1/3 skd_simulate: 12 HDL-64 scans, seed 7 -> $BAG (mcap)"
 "$PY" -m skd_ros.tools.simulate --out "$BAG" --scans 12 --seed 7 --sensor hdl64 \
     --format mcap --azimuth-steps 1024 --overwrite
 
-echo "== 2/2 skd_replay: consecutive pairs, featnet + random, K=256 -> $OUT/results"
+echo "== 2/3 skd_demo: skd_detector + skd_registration over DDS, first 6 scans"
+"$PY" -m skd_ros.nodes.demo "$BAG" --gt-topic /ground_truth/odom --scans 6 \
+    --num-keypoints 256 --out "$OUT"
+
+echo "== 3/3 skd_replay: consecutive pairs, featnet + random, K=256 -> $OUT/results"
 "$PY" -m skd_ros.tools.replay "$BAG" --gt-topic /ground_truth/odom --pair-mode consecutive \
     --detectors featnet,random --reference none --num-keypoints 256 \
     --out "$OUT/results" --write-bag "$OUT/keypoints.mcap"
