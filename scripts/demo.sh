@@ -10,12 +10,12 @@ OUT="${2:-build/demo}"
 BAG="$OUT/drive"
 
 mkdir -p "$OUT"
-echo "== 1/3 skd_simulate: 12 HDL-64 scans, seed 7 -> $BAG (mcap)"
-"$PY" -m skd_ros.tools.simulate --out "$BAG" --scans 12 --seed 7 --sensor hdl64 \
+echo "== 1/3 skd_simulate: 8 HDL-64 scans, seed 7 -> $BAG (mcap)"
+"$PY" -m skd_ros.tools.simulate --out "$BAG" --scans 8 --seed 7 --sensor hdl64 \
     --format mcap --azimuth-steps 1024 --overwrite
 
-echo "== 2/3 skd_demo: skd_detector + skd_registration over DDS, first 6 scans"
-"$PY" -m skd_ros.nodes.demo "$BAG" --gt-topic /ground_truth/odom --scans 6 \
+echo "== 2/3 skd_demo: skd_detector + skd_registration over DDS, first 4 scans"
+"$PY" -m skd_ros.nodes.demo "$BAG" --gt-topic /ground_truth/odom --scans 4 \
     --num-keypoints 256 --out "$OUT"
 
 echo "== 3/3 skd_replay: consecutive pairs, featnet + random, K=256 -> $OUT/results"
