@@ -243,6 +243,7 @@ def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans):
     probe, process = detector
     stamp = probe.publish(cloud(scans[0][0]))  # warm: the model has run at least once
     assert probe.wait_output(stamp), read_log('detector')
+    probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up: a fresh baseline
     received = probe.wait_counter('received', 1)
     dropped = probe.wait_counter('dropped', 0)
     rss_before = _rss_mb(process.pid)

@@ -117,6 +117,15 @@ def _run(dataset, count: int) -> tuple[list[ScanResult], tuple[np.ndarray, np.nd
     try:
         _wait(executor, lambda: publisher.get_subscription_count() > 0, START_TIMEOUT_S, 'nodes')
         _wait(executor, lambda: node.count_publishers('skd/odometry') > 0, START_TIMEOUT_S, 'odom')
+        # skd_registration must be subscribed to the descriptors before the first scan (volatile
+        # QoS: a late subscriber misses it); we are the other subscriber.
+        _wait(
+            executor,
+            lambda: node.count_subscribers('skd/descriptors') >= 2,
+            START_TIMEOUT_S,
+            'registration subscription',
+        )
+        executor.spin_once(timeout_sec=1.0)
         for i in range(count):
             scan = dataset[i]
             stamp = (1_000 + i // 10, (i % 10) * 100_000_000)
