@@ -31,6 +31,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
 from skd_ros.cloud import CloudFormatError, xyz
+from skd_ros.datasets._geometry import matrix_to_quat
 from skd_ros.nodes.common import (
     ScanStats,
     Worker,
@@ -348,29 +349,9 @@ def _pose(transform: np.ndarray) -> Pose:
     """Convert a 4x4 rigid transform to a geometry_msgs/Pose."""
     pose = Pose()
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in transform[:3, 3])
-    x, y, z, w = _quaternion(transform[:3, :3])
+    x, y, z, w = (float(c) for c in matrix_to_quat(transform[:3, :3]))
     pose.orientation = Quaternion(x=x, y=y, z=z, w=w)
     return pose
-
-
-def _quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """Rotation matrix -> unit quaternion (x, y, z, w), numerically stable for any angle."""
-    m = rotation
-    trace = np.trace(m)
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        q = (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        v = np.empty(3)
-        v[i] = s / 4
-        v[j] = (m[j, i] + m[i, j]) / s
-        v[k] = (m[k, i] + m[i, k]) / s
-        q = v[0], v[1], v[2], (m[k, j] - m[j, k]) / s
-    norm = float(np.sqrt(sum(c * c for c in q)))
-    return tuple(float(c) / norm for c in q)
 
 
 def _covariance(ok: bool) -> list[float]:
