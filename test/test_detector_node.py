@@ -221,7 +221,7 @@ def test_bad_inputs_are_counted_and_survived(detector, scans):
     output = probe.wait_output(stamp, timeout=90.0)
     assert output, read_log('detector')
     assert output[0].width == K
-    assert probe.counter('oversize') >= 1
+    assert probe.wait_counter('oversize', 1) >= 1  # diagnostics come at 1 Hz
     # ... and good scans still go through.
     stamp = probe.publish(cloud(scans[0][0]))
     assert probe.wait_output(stamp), read_log('detector')
