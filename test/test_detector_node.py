@@ -297,7 +297,9 @@ def test_lifecycle_through_services(tester, weights, scans):
 
         assert lifecycle.change('activate')
         assert lifecycle.state() == 'active'
-        # The subscription may need a moment to match: publish until the first output.
+        # A fresh publisher, discovered together with the new subscription (the old one
+        # sometimes never matched it); publish until the first output.
+        probe.publisher = tester.node.create_publisher(PointCloud2, '/lc/points', 10)
         deadline = time.monotonic() + SCAN_TIMEOUT_S
         output = None
         while output is None and time.monotonic() < deadline:
