@@ -76,6 +76,27 @@ class RosTester:
             self.executor.spin_once(timeout_sec=0.05)
         return predicate() or None
 
+    def publish_until(
+        self,
+        publish: Callable[[], Any],
+        predicate: Callable[[Any], Any],
+        timeout: float,
+        resend_s: float = 10.0,
+    ) -> Any:
+        """Call ``publish()`` until ``predicate(its result)`` is truthy (returned) or time is up.
+
+        DDS drops what a writer sends before discovery has matched every reader on the way
+        (here: tester -> detector -> registration, three processes), so the first message of a
+        fresh graph is resent every ``resend_s`` seconds until its output shows up.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            sent = publish()
+            wait = min(resend_s, deadline - time.monotonic())
+            value = self.spin_until(lambda sent=sent: predicate(sent), max(wait, 0.0))
+            if value or time.monotonic() >= deadline:
+                return value
+
     def call(self, client: Any, request: Any, timeout: float = 30.0) -> Any:
         """Call a service (waiting for it); fail the test on timeout."""
         assert client.wait_for_service(timeout_sec=timeout), f'no service {client.srv_name}'

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import array
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -78,15 +77,22 @@ class Probe:
         self.publisher.publish(msg)
         return self._sec, 500
 
+    def output(self, stamp: tuple[int, int]):
+        """Return the (keypoints, descriptors) messages with ``stamp`` received so far, or None."""
+        kp = [m for m in self.keypoints if stamp_of(m) == stamp]
+        de = [m for m in self.descriptors if stamp_of(m) == stamp]
+        return (kp[0], de[0]) if kp and de else None
+
     def wait_output(self, stamp: tuple[int, int], timeout: float = SCAN_TIMEOUT_S):
         """Return the (keypoints, descriptors) messages with ``stamp``, or None."""
+        return self.tester.spin_until(lambda: self.output(stamp), timeout)
 
-        def found():
-            kp = [m for m in self.keypoints if stamp_of(m) == stamp]
-            de = [m for m in self.descriptors if stamp_of(m) == stamp]
-            return (kp[0], de[0]) if kp and de else None
+    def request(self, msg: PointCloud2, timeout: float = SCAN_TIMEOUT_S):
+        """Publish ``msg`` (resent with a new stamp until answered); return its outputs or None.
 
-        return self.tester.spin_until(found, timeout)
+        For the first scan after the graph changed, which DDS may drop before discovery.
+        """
+        return self.tester.publish_until(lambda: self.publish(msg), self.output, timeout)
 
     def counter(self, name: str) -> int:
         """Return the latest value of a diagnostics counter (-1: no diagnostics yet)."""
@@ -121,8 +127,7 @@ def detector(tester, weights):
 def test_keypoints_and_descriptors_of_a_simulated_scan(detector, scans):
     probe, _ = detector
     points, _ = scans[0]
-    stamp = probe.publish(cloud(points, 'velodyne'))
-    output = probe.wait_output(stamp)
+    output = probe.request(cloud(points, 'velodyne'))
     assert output, read_log('detector')
     keypoints, descriptors = output
     for msg in (keypoints, descriptors):
@@ -148,8 +153,7 @@ def test_kitti_scan(detector):
     path = shared_data('kitti00') / '000000.bin'
     raw = np.fromfile(path, np.float32).reshape(-1, 4)
     probe, _ = detector
-    stamp = probe.publish(cloud(points_from_xyz(raw[:, :3], intensity=raw[:, 3]), 'velo_link'))
-    output = probe.wait_output(stamp)
+    output = probe.request(cloud(points_from_xyz(raw[:, :3], intensity=raw[:, 3]), 'velo_link'))
     assert output, read_log('detector')
     xyz, _, descriptor = descriptors_from_cloud(output[1])
     assert output[1].header.frame_id == 'velo_link'
@@ -176,8 +180,7 @@ def test_runtime_parameters(detector, tester, scans):
     results = tester.set_parameters('skd_detector', num_keypoints=40, frame_id='override')
     assert all(r.successful for r in results), results
     try:
-        stamp = probe.publish(cloud(scans[1][0]))
-        output = probe.wait_output(stamp)
+        output = probe.request(cloud(scans[1][0]))
         assert output, read_log('detector')
         assert output[0].width == 40 and output[1].width == 40
         assert output[0].header.frame_id == 'override'
@@ -241,8 +244,7 @@ def _rss_mb(pid: int) -> float:
 def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans):
     """Scans at 20 Hz to a slower detector: drops counted, newest processed, memory bounded."""
     probe, process = detector
-    stamp = probe.publish(cloud(scans[0][0]))  # warm: the model has run at least once
-    assert probe.wait_output(stamp), read_log('detector')
+    assert probe.request(cloud(scans[0][0])), read_log('detector')  # warm: the model has run
     probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up: a fresh baseline
     received = probe.wait_counter('received', 1)
     dropped = probe.wait_counter('dropped', 0)
@@ -270,6 +272,7 @@ def test_lifecycle_through_services(tester, weights, scans):
         *COMMON_ARGS,
         '-p', 'autostart:=false',
         '-p', 'featnet_weights:=/nonexistent/featnet.pt',
+        '-p', 'qos_reliability:=reliable',  # best effort loses MB clouds that UDP fragments
         '-r', '__node:=skd_detector_lc',
         '-r', 'points:=/lc/points',
         '-r', 'skd/keypoints:=/lc/keypoints',
@@ -297,14 +300,7 @@ def test_lifecycle_through_services(tester, weights, scans):
 
         assert lifecycle.change('activate')
         assert lifecycle.state() == 'active'
-        # A fresh publisher, discovered together with the new subscription (the old one
-        # sometimes never matched it); publish until the first output.
-        probe.publisher = tester.node.create_publisher(PointCloud2, '/lc/points', 10)
-        deadline = time.monotonic() + SCAN_TIMEOUT_S
-        output = None
-        while output is None and time.monotonic() < deadline:
-            output = probe.wait_output(probe.publish(cloud(scans[0][0])), timeout=5.0)
-        assert output, read_log('detector_lc')
+        assert probe.request(cloud(scans[0][0])), read_log('detector_lc')
 
         assert lifecycle.change('deactivate')
         assert lifecycle.state() == 'inactive'

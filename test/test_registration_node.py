@@ -211,15 +211,19 @@ def _diagnostics_type():
     return DiagnosticArray
 
 
-def _wait(graph, stamp, inboxes=('odometry', 'icp', 'pose', 'relative')):
+INBOXES = ('odometry', 'icp', 'pose', 'relative')
+
+
+def _found(graph, stamp, inboxes=INBOXES):
+    """Return the first message with ``stamp`` in each inbox, or None while one is missing."""
+    got = [[m for m in graph[name] if graph['ros'].stamp_of(m) == stamp] for name in inboxes]
+    return [g[0] for g in got] if all(got) else None
+
+
+def _wait(graph, stamp, inboxes=INBOXES):
     """Return the message with ``stamp`` from each inbox, or fail with the node logs."""
     ros, tester = graph['ros'], graph['tester']
-
-    def found():
-        got = [[m for m in graph[name] if ros.stamp_of(m) == stamp] for name in inboxes]
-        return [g[0] for g in got] if all(got) else None
-
-    messages = tester.spin_until(found, SCAN_TIMEOUT_S)
+    messages = tester.spin_until(lambda: _found(graph, stamp, inboxes), SCAN_TIMEOUT_S)
     assert messages, ros.read_log('registration') + ros.read_log('reg_detector')
     return messages
 
@@ -244,7 +248,14 @@ def test_odometry_follows_the_simulated_drive(graph):
     poses = []
     for k, (points, truth) in enumerate(scans[:6]):
         header = Header(stamp=Time(sec=50 + k, nanosec=1000), frame_id='lidar')
-        graph['points'].publish(create_cloud(header, points))
+        msg = create_cloud(header, points)
+        if k == 0:  # the first scan of a fresh graph may be dropped before DDS discovery
+            tester.publish_until(
+                lambda msg=msg: graph['points'].publish(msg), lambda _: _found(graph, (50, 1000)),
+                SCAN_TIMEOUT_S,
+            )  # fmt: skip
+        else:
+            graph['points'].publish(msg)
         odometry, icp, pose, relative = _wait(graph, (50 + k, 1000))
         assert odometry.header.frame_id == 'odom' and odometry.child_frame_id == 'lidar'
         assert pose.header.frame_id == 'odom'
