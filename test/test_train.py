@@ -9,8 +9,9 @@ import torch.nn.functional as F  # noqa: N812
 from conftest import shared_data
 
 from skd_ros.nn.featnet import FeatNet
+from skd_ros.sim import PairSampler, SamplerConfig
 from skd_ros.tools.train import main as train_main
-from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans
+from skd_ros.train.data import DataError, PairConfig, TripletSampler, load_real_scans
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, TrainError
 from skd_ros.train.losses import correspondence_nce, weighted_triplet_loss
 
@@ -51,6 +52,21 @@ def test_triplet_sampler_pose_maps_anchor_onto_positive():
     assert nearest.median() < 0.5 and nearest.median() < negative.median()
 
 
+def test_simulated_triplets_pose_maps_anchor_keypoints_into_the_other_sweep():
+    sim = PairSampler(SamplerConfig(seed=5, n_worlds=1, azimuth_steps=1024))
+    sampler = TripletSampler({}, replace(TINY, random_yaw=True, sim_fraction=1.0), 4, [sim])
+    b = sampler.batch(2)
+    assert b['positive_support'].shape == (2, 2048, 3) and b['R'].shape == (2, 3, 3)
+    warped = b['anchor_centers'] @ b['R'].transpose(1, 2) + b['t'].unsqueeze(1)
+    nearest = torch.cdist(warped, b['positive_support']).amin(dim=2)
+    unwarped = torch.cdist(b['anchor_centers'], b['positive_support']).amin(dim=2)
+    # Two different sweeps (<= 5 m apart, random yaw): the exact pose puts the keypoints on
+    # the other sweep's surfaces; a wrong one (here: none) leaves them metres away.
+    assert nearest.median() < 0.5 and unwarped.median() > 2 * nearest.median()
+    with pytest.raises(DataError, match='simulated'):
+        TripletSampler({}, replace(TINY, sim_fraction=0.5), 0)
+
+
 def test_config_validation():
     with pytest.raises(TrainError, match='device'):
         FeatNetTrainConfig(device='tpu')
@@ -58,6 +74,8 @@ def test_config_validation():
         FeatNetTrainConfig(batch_size=0)
     with pytest.raises(ValueError, match='keep_fraction'):
         PairConfig(keep_fraction=0.0)
+    with pytest.raises(ValueError, match='sim_fraction'):
+        PairConfig(sim_fraction=1.5)
 
 
 def test_two_step_training_writes_a_resumable_checkpoint(tmp_path):

@@ -44,6 +44,12 @@ def _add_featnet(sub: argparse._SubParsersAction) -> None:
     ap.add_argument('--support-points', type=int, default=p.support_points)
     ap.add_argument('--sample-points', type=int, default=p.sample_points)
     ap.add_argument('--num-clusters', type=int, default=p.num_clusters)
+    ap.add_argument(
+        '--sim-fraction',
+        type=float,
+        default=p.sim_fraction,
+        help='share of triplets from simulated pairs (skd_ros.sim), the rest from real scans',
+    )
     ap.set_defaults(run=_run_featnet)
 
 
@@ -53,6 +59,7 @@ def _run_featnet(args: argparse.Namespace) -> None:
         support_points=args.support_points,
         sample_points=args.sample_points,
         num_clusters=args.num_clusters,
+        sim_fraction=args.sim_fraction,
     )
     cfg = FeatNetTrainConfig(
         data_root=args.data_root,

@@ -6,6 +6,11 @@ randomly subsampled and jittered; the negative is a different scan (different pl
 apart by construction). Frames that are not sensor-centred (manifest ``note``) need no special
 care: the crop is a horizontal disc about the origin, and the network sees only offsets.
 
+Simulated pairs (``PairConfig.sim_fraction`` of the triplets, from ``skd_ros.sim.PairSampler``):
+anchor and positive are two real sweeps of one simulated place (<= 5 m apart, exact relative
+pose), the negative a sweep > 50 m away; the anchor keypoints are drawn where the positive saw
+the scene too, so their warped positions have a neighbourhood in the positive.
+
 Every cloud is returned as ``support`` (``support_points`` points of the 0.2 m voxel crop, the
 neighbourhoods are drawn from it, as dense as the test data) and ``centers`` (``num_clusters``
 points by farthest-point sampling of a ``sample_points`` subset, METHOD.md's 4096 / 512).
@@ -21,6 +26,19 @@ import numpy as np
 import torch
 
 from skd_ros.nn.ops import farthest_point_sampling, voxel_downsample
+from skd_ros.sim import PairSampler, SamplerConfig
+
+# Training worlds: (style, sensor, sampler seed). Held-out descriptor validation
+# (train/descriptor_eval.py) uses sampler seeds >= 1000, so its worlds are never trained on.
+SIM_SOURCES = (('urban', 'hdl64', 0), ('suburban', 'os1-128', 1), ('sparse', 'hdl32', 2))
+
+
+def sim_samplers() -> list[PairSampler]:
+    """Return the simulated-pair streams that training draws from (one per world style)."""
+    return [
+        PairSampler(SamplerConfig(seed=seed, sensor=sensor, world=style))
+        for style, sensor, seed in SIM_SOURCES
+    ]
 
 
 class DataError(ValueError):
@@ -44,8 +62,12 @@ class PairConfig:
     rot_sigma: float = 0.06
     rot_clip: float = 0.18
     random_yaw: bool = False
+    sim_fraction: float = 0.0
+    overlap_cell_m: float = 0.5
 
     def __post_init__(self) -> None:
+        if not 0 <= self.sim_fraction <= 1:
+            raise ValueError(f'PairConfig.sim_fraction must be in [0, 1], got {self.sim_fraction}')
         if not 0 < self.keep_fraction <= 1:
             raise ValueError(
                 f'PairConfig.keep_fraction must be in (0, 1], got {self.keep_fraction}'
@@ -95,11 +117,20 @@ def _rotation(angles: np.ndarray) -> np.ndarray:
 class TripletSampler:
     """Draws (anchor, positive, negative) triplets from real scans; reproducible per seed."""
 
-    def __init__(self, scans: dict[str, np.ndarray], config: PairConfig, seed: int):
+    def __init__(
+        self,
+        scans: dict[str, np.ndarray],
+        config: PairConfig,
+        seed: int,
+        sims: list[PairSampler] | None = None,
+    ):
+        if config.sim_fraction > 0 and not sims:
+            raise DataError('PairConfig.sim_fraction > 0 needs simulated pair samplers')
         self.names = sorted(scans)
         self.scans = scans
         self.config = config
         self.rng = np.random.default_rng(seed)
+        self.sims = sims or []
 
     def _small_rotation(self) -> np.ndarray:
         c = self.config
@@ -122,14 +153,24 @@ class TripletSampler:
         )
         return (vox + noise).astype(np.float32)
 
-    def _finish(self, cloud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """-> support (support_points, 3), centres (num_clusters, 3)."""
+    def _finish(
+        self, cloud: np.ndarray, keypoint_mask: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """-> support (support_points, 3), centres (num_clusters, 3).
+
+        ``keypoint_mask``: the points that centres may be drawn from (all when None or when
+        fewer than ``num_clusters`` are allowed).
+        """
         c = self.config
         if len(cloud) < c.sample_points:
             raise DataError(f'cloud has {len(cloud)} points after cropping, < {c.sample_points}')
         pick = self.rng.choice(len(cloud), c.support_points, replace=len(cloud) < c.support_points)
         support = cloud[pick]
-        sample = torch.from_numpy(cloud[self.rng.choice(len(cloud), c.sample_points, False)])
+        pool = cloud
+        if keypoint_mask is not None and keypoint_mask.sum() >= c.num_clusters:
+            pool = cloud[keypoint_mask]
+        take = self.rng.choice(len(pool), c.sample_points, replace=len(pool) < c.sample_points)
+        sample = torch.from_numpy(pool[take])
         fps = farthest_point_sampling(sample.unsqueeze(0), c.num_clusters)[0]
         return support, sample[fps].numpy()
 
@@ -140,6 +181,8 @@ class TripletSampler:
 
     def sample(self) -> dict[str, np.ndarray]:
         """One triplet: support/centres of anchor, positive, negative, and T_positive_anchor."""
+        if self.sims and self.rng.random() < self.config.sim_fraction:
+            return self._sim_sample()
         c = self.config
         a, n = self.rng.choice(len(self.names), 2, replace=False)
         scan = self.scans[self.names[a]]
@@ -159,7 +202,35 @@ class TripletSampler:
         out['t'] = t.astype(np.float32)
         return out
 
+    def _sim_sample(self) -> dict[str, np.ndarray]:
+        """Draw a triplet from a simulated pair: two sweeps of one place and a far one."""
+        sim = self.sims[int(self.rng.integers(len(self.sims)))]
+        pair = sim.pair(int(self.rng.integers(2**31)))
+        (rot_a, s_a), (rot_p, s_p), (rot_n, s_n) = self._pose(), self._pose(), self._pose()
+        anchor = self._cloud(pair.source @ rot_a.T + s_a, 1.0)
+        positive = self._cloud(pair.target @ rot_p.T + s_p, self.config.keep_fraction)
+        negative = self._cloud(pair.negative @ rot_n.T + s_n, 1.0)
+        # x_t = R0 x_s + t0, x_a = R_a x_s + s_a, x_p = R_p x_t + s_p  =>  x_p = R x_a + t
+        rot0, t0 = pair.T_target_source[:3, :3], pair.T_target_source[:3, 3]
+        r = rot_p @ rot0 @ rot_a.T
+        t = rot_p @ t0 + s_p - r @ s_a
+        seen = _cells(positive, self.config.overlap_cell_m)
+        overlap = np.isin(_cells(anchor @ r.T + t, self.config.overlap_cell_m), seen)
+        out = {}
+        out['anchor_support'], out['anchor_centers'] = self._finish(anchor, overlap)
+        out['positive_support'], out['positive_centers'] = self._finish(positive)
+        out['negative_support'], out['negative_centers'] = self._finish(negative)
+        out['R'] = r.astype(np.float32)
+        out['t'] = t.astype(np.float32)
+        return out
+
     def batch(self, size: int) -> dict[str, torch.Tensor]:
         """``size`` triplets stacked into tensors (B, ...)."""
         items = [self.sample() for _ in range(size)]
         return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
+
+
+def _cells(xyz: np.ndarray, cell_m: float) -> np.ndarray:
+    """One int64 key per point: its cell of a ``cell_m`` grid (for overlap tests)."""
+    ijk = np.floor(xyz / cell_m).astype(np.int64) + (1 << 20)
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]

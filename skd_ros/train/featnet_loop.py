@@ -25,7 +25,7 @@ from torch import nn
 from tqdm import tqdm
 
 from skd_ros.nn.featnet import FeatNet, FeatNetConfig
-from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans
+from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans, sim_samplers
 from skd_ros.train.losses import correspondence_nce, weighted_triplet_loss
 
 HOLDOUT_SCANS = ('kitti_object_testing_000005', 'nuscenes_n015-2018-07-24-11-22-45+0800')
@@ -206,7 +206,8 @@ def train_featnet(cfg: FeatNetTrainConfig, resume: str | None = None) -> Path:
     net = FeatNet(cfg.model).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     step = 0
-    sampler = TripletSampler(scans, cfg.pair, seed=cfg.seed * 1000 + rank)
+    sims = sim_samplers() if cfg.pair.sim_fraction > 0 else None
+    sampler = TripletSampler(scans, cfg.pair, seed=cfg.seed * 1000 + rank, sims=sims)
     if ckpt is not None:
         net.load_state_dict(ckpt['model'])
         opt.load_state_dict(ckpt['optimizer'])
@@ -224,7 +225,8 @@ def train_featnet(cfg: FeatNetTrainConfig, resume: str | None = None) -> Path:
         held = {k: v for k, v in held.items() if k in cfg.holdout} or scans
         if len(held) < 2:
             held = {**held, **dict(list(scans.items())[:1])}
-        val = TripletSampler(held, replace(cfg.pair, random_yaw=True), seed=12345)
+        val_pair = replace(cfg.pair, random_yaw=True, sim_fraction=0.0)  # real held-out scans
+        val = TripletSampler(held, val_pair, seed=12345)
         val = val.batch(cfg.val_triplets)
 
     objective = TripletObjective(net, cfg)
