@@ -173,7 +173,10 @@ class Pipeline:
         timings['detect'] = _ms_since(start)
 
         start = time.perf_counter()
-        descriptor = self._describe(tensor, tensor[index])
+        if selection.descriptor is not None:
+            descriptor = selection.descriptor.float().cpu().numpy()
+        else:
+            descriptor = self._describe(tensor, tensor[index], selection.orientation)
         timings['describe'] = _ms_since(start)
         index = index.cpu().numpy()
         return Keypoints(
@@ -195,11 +198,18 @@ class Pipeline:
         centers = torch.from_numpy(np.asarray(xyz, dtype=np.float32).reshape(-1, 3)).to(device)
         return self._describe(torch.from_numpy(cloud).to(device), centers)
 
-    def _describe(self, cloud: torch.Tensor, centers: torch.Tensor) -> np.ndarray:
+    def _describe(
+        self, cloud: torch.Tensor, centers: torch.Tensor, orientation: torch.Tensor | None = None
+    ) -> np.ndarray:
+        """Descriptors at ``centers``; ``orientation`` (K,2): the regressed one, if known."""
         if centers.shape[0] == 0 or cloud.shape[0] == 0:
             return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
-        with torch.inference_mode():  # forward: one ball query for orientation and descriptor
-            descriptor = self.model(cloud[None], centers[None])['descriptor']
+        with torch.inference_mode():
+            if orientation is None:  # forward: one ball query for orientation and descriptor
+                descriptor = self.model(cloud[None], centers[None])['descriptor']
+            else:
+                descriptor = self.model.describe(cloud[None], centers[None], orientation[None])
+                descriptor = descriptor['descriptor']
         return descriptor[0].float().cpu().numpy()
 
 

@@ -163,9 +163,11 @@ def test_pipeline_tiny_or_empty_input_never_raises(untrained_weights, detector, 
     assert len(pipeline.run(np.full((3, 3), np.nan, np.float32))) == 0
 
 
-def test_describe_at_matches_run(untrained_weights):
-    pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=untrained_weights,
-                                       num_keypoints=20))  # fmt: skip
+@pytest.mark.parametrize('detector', ['random', 'featnet', 'saliency', 'elf', 'skd'])
+def test_describe_at_matches_run(untrained_weights, detector):
+    """Descriptors that detectors hand on (orientation, saliency pass) equal a fresh forward."""
+    pipeline = Pipeline(PipelineConfig(detector=detector, featnet_weights=untrained_weights,
+                                       num_keypoints=20, num_candidates=600))  # fmt: skip
     points = _scene()
     result = pipeline.run(points)
     np.testing.assert_allclose(pipeline.describe_at(points, result.xyz), result.descriptor,

@@ -13,10 +13,17 @@ if TYPE_CHECKING:
 
 
 class Selection(NamedTuple):
-    """Chosen keypoints, best first: ``index`` (K,) int64 into the cloud, ``score`` (K,)."""
+    """Chosen keypoints, best first: ``index`` (K,) int64 into the cloud, ``score`` (K,).
+
+    Detectors that ran the 3DFeat-Net at the chosen points may hand on what the pipeline would
+    otherwise recompute there, with the same values: ``orientation`` (K,2), the regressed one,
+    or ``descriptor`` (K,D), the finished descriptor.
+    """
 
     index: torch.Tensor
     score: torch.Tensor
+    orientation: torch.Tensor | None = None
+    descriptor: torch.Tensor | None = None
 
 
 class Detector(ABC):
@@ -24,7 +31,7 @@ class Detector(ABC):
 
     ``select`` gets the preprocessed cloud (N,3) on the model's device and the shared 3DFeat-Net
     (detectors may use it or not) and returns at most ``k`` keypoints, sorted by score.
-    Descriptors are not its business: the pipeline computes them at the chosen points.
+    Descriptors are the pipeline's business (see ``Selection`` for what a detector may pass on).
     """
 
     name: str = ''

@@ -74,4 +74,4 @@ class ElfDetector(Detector):
             keep = torch.argsort(score, descending=True, stable=True)
         floor = kapur_score_threshold(score[keep])
         keep = keep[score[keep] >= floor][:k]
-        return Selection(candidates[keep], score[keep].float())
+        return Selection(candidates[keep], score[keep].float(), descriptor=result.descriptor[keep])

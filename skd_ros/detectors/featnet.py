@@ -35,7 +35,8 @@ class FeatNetDetector(Detector):
             return empty_selection(cloud.device)
         # Stage 1: attention at every candidate.
         candidates = random_subset(n, self.config.num_candidates, self.config.seed, cloud.device)
-        attention = model.detect(cloud[None], cloud[candidates][None])['attention'][0]
+        detection = model.detect(cloud[None], cloud[candidates][None])
+        attention, orientation = detection['attention'][0], detection['orientation'][0]
         # Stage 2: NMS over the 50 nearest neighbours within the radius (sorted by score).
         if self.config.nms_radius > 0:
             keep = radius_nms(
@@ -47,4 +48,4 @@ class FeatNetDetector(Detector):
         score = attention[keep]
         floor = max(MIN_RELATIVE_ATTENTION * float(attention.max()), self.config.score_threshold)
         keep = keep[score >= floor][:k]
-        return Selection(candidates[keep], attention[keep].float())
+        return Selection(candidates[keep], attention[keep].float(), orientation[keep])

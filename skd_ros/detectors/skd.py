@@ -2,7 +2,8 @@
 
 All three sample ``num_candidates`` cloud points (seeded, as the 3DFeat-Net detector) and compute
 the saliency there in one batched autograd pass (``skd_ros.nn.saliency``; gradients are enabled
-inside even though the pipeline runs detectors under ``torch.inference_mode``).
+inside even though the pipeline runs detectors under ``torch.inference_mode``). That pass also
+yields the descriptors, which go to the pipeline with the selection.
 
 - ``saliency``: the paper's equations alone: top K by the standardised score s_i (no Phi, no NMS,
   no threshold; s_i is a z-score, so a floor of 0 would drop half the cloud).
@@ -49,9 +50,11 @@ class SaliencyDetector(Detector):
         candidates = random_subset(
             cloud.shape[0], self.config.num_candidates, self.config.seed, cloud.device
         )
-        score = cached_saliency(model, cloud, candidates, self.mode).score
-        order = torch.argsort(score[self.layer], descending=True, stable=True)[:k]
-        return Selection(candidates[order], score[self.layer][order].float())
+        result = cached_saliency(model, cloud, candidates, self.mode)
+        score = result.score[self.layer]
+        order = torch.argsort(score, descending=True, stable=True)[:k]
+        descriptor = result.descriptor[order]
+        return Selection(candidates[order], score[order].float(), descriptor=descriptor)
 
 
 class SkdDetector(Detector):
@@ -69,15 +72,15 @@ class SkdDetector(Detector):
 
     def likelihood(
         self, cloud: torch.Tensor, model: FeatNet, candidates: torch.Tensor
-    ) -> torch.Tensor:
-        """Keypoint likelihood (M,) of the ``candidates`` of ``cloud``."""
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keypoint likelihood (M,) and descriptors (M,D) of the ``candidates`` of ``cloud``."""
         c = self.net.config
-        result = cached_saliency(model, cloud, candidates, c.mode)
+        result = cached_saliency(model, cloud, candidates, c.mode, layers=(c.layer,))
         with torch.no_grad():
             logits = self.net(
                 cloud[candidates][None], result.score[c.layer][None], result.descriptor[None]
             )
-        return torch.sigmoid(logits[0])
+        return torch.sigmoid(logits[0]), result.descriptor
 
     def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:
         """Top ``k`` candidates by likelihood (>= ``score_threshold``)."""
@@ -86,13 +89,13 @@ class SkdDetector(Detector):
             return empty_selection(cloud.device)
         candidates = random_subset(n, self.config.num_candidates, self.config.seed, cloud.device)
         with torch.inference_mode(False):
-            prob = self.likelihood(cloud, model, candidates)
+            prob, descriptor = self.likelihood(cloud, model, candidates)
         if self.use_nms and self.config.nms_radius > 0:
             keep = radius_nms(cloud[candidates], prob, self.config.nms_radius, NMS_MAX_NEIGHBORS)
         else:
             keep = torch.argsort(prob, descending=True, stable=True)
         keep = keep[prob[keep] >= self.config.score_threshold][:k]
-        return Selection(candidates[keep], prob[keep].float())
+        return Selection(candidates[keep], prob[keep].float(), descriptor=descriptor[keep])
 
 
 class SkdNmsDetector(SkdDetector):

@@ -135,23 +135,29 @@ def _fingerprint(*tensors: torch.Tensor) -> str:
 
 
 def cached_saliency(
-    model: FeatNet, cloud: torch.Tensor, candidates: torch.Tensor, mode: str = 'center'
+    model: FeatNet,
+    cloud: torch.Tensor,
+    candidates: torch.Tensor,
+    mode: str = 'center',
+    layers: tuple[int, ...] = LAYERS,
 ) -> SaliencyResult:
-    """``compute_saliency`` for all four layers, memoised on (weights, cloud, candidates, mode).
+    """``compute_saliency``, memoised on (weights, cloud, candidates, mode).
 
     Detectors that share the saliency (``saliency``, ``elf``, ``skd``, the layer sweep) and
-    repeated calls on the same cloud with another K (the evaluation) then pay for it once. The
-    last ``CACHE_SIZE`` results are kept.
+    repeated calls on the same cloud with another K (the evaluation) then pay for it once: a
+    cached result that has every requested layer is returned. Each layer costs a backward
+    pass, so a detector that needs one asks for one (``skd``). The last ``CACHE_SIZE`` results
+    are kept.
     """
     key = (
         mode,
         _fingerprint(model.desc_out.linear.weight, model.desc_mlp1[0].linear.weight),
         _fingerprint(cloud, candidates),
     )
-    if key in _cache:
+    if key in _cache and set(layers) <= set(_cache[key].score):
         _cache.move_to_end(key)
         return _cache[key]
-    result = compute_saliency(model, cloud, candidates, LAYERS, mode)
+    result = compute_saliency(model, cloud, candidates, layers, mode)
     _cache[key] = result
     while len(_cache) > CACHE_SIZE:
         _cache.popitem(last=False)
