@@ -108,6 +108,50 @@ class ScanStats:
         return counts, statistics.median(latencies) if latencies else None
 
 
+class ScanNode(LifecycleNode):
+    """The lifecycle shape both nodes share: a worker fed the newest scan, lifecycle outputs.
+
+    Subclasses set ``_stats`` (with 'received' and 'dropped' counters), create ``_worker`` on
+    activation and ``_outputs`` (name -> lifecycle publisher) on configuration, and implement
+    ``_release_active`` / ``_release_configured`` (calling ``_destroy_outputs``).
+    """
+
+    def __init__(self, node_name: str, **kwargs: Any) -> None:
+        self.finalized = False
+        self._worker: Worker | None = None
+        self._outputs: dict[str, Any] = {}
+        super().__init__(node_name, **kwargs)
+
+    def _offer(self, msg: Any) -> None:
+        """Executor thread: hand the newest message to the worker (a waiting one is dropped)."""
+        self._stats.count('received')
+        if self._worker.mailbox.put((msg, monotonic_ms())):
+            self._stats.count('dropped')
+
+    def _stop_worker(self) -> None:
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+
+    def _destroy_outputs(self) -> None:
+        for publisher in self._outputs.values():
+            self.destroy_lifecycle_publisher(publisher)
+        self._outputs = {}
+
+    def _release_active(self) -> None:
+        raise NotImplementedError
+
+    def _release_configured(self) -> None:
+        raise NotImplementedError
+
+    def on_shutdown(self, state: Any) -> TransitionCallbackReturn:
+        """Release whatever the current state owns."""
+        self._release_active()
+        self._release_configured()
+        self.finalized = True
+        return TransitionCallbackReturn.SUCCESS
+
+
 def check_reliability(name: str, value: str) -> None:
     """Raise ValueError unless ``value`` names a reliability of :data:`RELIABILITY`."""
     if value not in RELIABILITY:

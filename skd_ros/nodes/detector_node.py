@@ -1,6 +1,6 @@
 """skd_detector: a lifecycle node, PointCloud2 in -> keypoints and descriptors out.
 
-Where a scan goes: ``_on_points`` (executor thread) puts it into the worker's one-slot mailbox;
+Where a scan goes: ``_offer`` (executor thread) puts it into the worker's one-slot mailbox;
 ``_process`` (worker thread) converts it, runs the :class:`~skd_ros.pipeline.Pipeline` and
 publishes ``skd/keypoints`` and ``skd/descriptors`` (layout: :mod:`skd_ros.nodes.messages`).
 
@@ -32,13 +32,14 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
 from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.detectors import available_detectors
 from skd_ros.nodes.common import (
+    ScanNode,
     ScanStats,
     Worker,
     check_reliability,
@@ -113,18 +114,15 @@ PIPELINE_PARAMETERS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
-class DetectorNode(LifecycleNode):
+class DetectorNode(ScanNode):
     """Lifecycle keypoint detector: ``points`` -> ``skd/keypoints``, ``skd/descriptors``."""
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
-        self.finalized = False
         self._pipeline: Pipeline | None = None
         self._config: PipelineConfig | None = None
         self._pending: PipelineConfig | None = None  # accepted change, built by the worker
         self._pending_lock = threading.Lock()
-        self._worker: Worker | None = None
         self._subscription = None
-        self._outputs: dict[str, Any] = {}
         self._report_timers: list[Any] = []
         self._stats = ScanStats(COUNTERS)
         self._last: dict[str, Any] = {}  # last scan's keypoints, latency, timings (diagnostics)
@@ -233,7 +231,7 @@ class DetectorNode(LifecycleNode):
         qos = input_qos(
             self.get_parameter('qos_reliability').value, self.get_parameter('qos_depth').value
         )
-        self._subscription = self.create_subscription(PointCloud2, 'points', self._on_points, qos)
+        self._subscription = self.create_subscription(PointCloud2, 'points', self._offer, qos)
         self._report_timers = [
             self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics),
             self.create_timer(LOG_PERIOD_S, self._log_summary),
@@ -253,37 +251,20 @@ class DetectorNode(LifecycleNode):
         self.get_logger().info('unconfigured')
         return TransitionCallbackReturn.SUCCESS
 
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Release whatever the current state owns."""
-        self._release_active()
-        self._release_configured()
-        self.finalized = True
-        return TransitionCallbackReturn.SUCCESS
-
     def _release_active(self) -> None:
         if self._subscription is not None:
             self.destroy_subscription(self._subscription)
             self._subscription = None
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
+        self._stop_worker()
         for timer in self._report_timers:
             self.destroy_timer(timer)
         self._report_timers = []
 
     def _release_configured(self) -> None:
-        for publisher in self._outputs.values():
-            self.destroy_lifecycle_publisher(publisher)
-        self._outputs = {}
+        self._destroy_outputs()
         self._pipeline = self._config = self._pending = None
 
     # ----------------------------------------------------------------- scans
-    def _on_points(self, msg: PointCloud2) -> None:
-        """Executor thread: only hand the newest scan to the worker."""
-        self._stats.count('received')
-        if self._worker.mailbox.put((msg, monotonic_ms())):
-            self._stats.count('dropped')
-
     def _process(self, item: tuple[PointCloud2, float]) -> None:
         """Worker thread: one scan in, keypoints and descriptors out (or a counted reason)."""
         msg, received_ms = item

@@ -1,6 +1,6 @@
 """skd_registration: a lifecycle node, keypoints + descriptors in -> odometry out.
 
-Where a scan goes: ``_on_descriptors`` (executor thread) puts the ``skd/descriptors`` message
+Where a scan goes: ``_offer`` (executor thread) puts the ``skd/descriptors`` message
 into the worker's one-slot mailbox; ``_process`` (worker thread) decodes it, steps the
 :class:`~skd_ros.nodes.odometry.OdometryChain` (matching, RANSAC per the protocol, optional ICP,
 failure policy) and publishes ``skd/odometry``, ``skd/pose``, ``skd/relative_pose``,
@@ -26,13 +26,14 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Pose, PoseStamped, Quaternion, TransformStamped, Vector3
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
 from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.datasets._geometry import matrix_to_quat
 from skd_ros.nodes.common import (
+    ScanNode,
     ScanStats,
     Worker,
     check_reliability,
@@ -74,16 +75,13 @@ ODOMETRY_PARAMETERS = {
 READ_ONLY = {'icp_refine'}
 
 
-class RegistrationNode(LifecycleNode):
+class RegistrationNode(ScanNode):
     """Lifecycle odometry node: ``skd/descriptors`` -> ``skd/odometry``, ``skd/pose``, /tf."""
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
-        self.finalized = False
         self._chain: OdometryChain | None = None
         self._config: OdometryConfig | None = None
-        self._worker: Worker | None = None
         self._inputs: list[Any] = []
-        self._outputs: dict[str, Any] = {}
         self._raw: OrderedDict[tuple[int, int], PointCloud2] = OrderedDict()
         self._raw_lock = threading.Lock()
         self._stats = ScanStats(COUNTERS)
@@ -197,9 +195,7 @@ class RegistrationNode(LifecycleNode):
         qos = input_qos(
             self.get_parameter('qos_reliability').value, self.get_parameter('qos_depth').value
         )
-        self._inputs = [
-            self.create_subscription(PointCloud2, 'skd/descriptors', self._on_descriptors, qos)
-        ]
+        self._inputs = [self.create_subscription(PointCloud2, 'skd/descriptors', self._offer, qos)]
         if self._config.icp_refine:
             raw_qos = input_qos(
                 self.get_parameter('points_qos_reliability').value,
@@ -221,36 +217,19 @@ class RegistrationNode(LifecycleNode):
         self._release_configured()
         return TransitionCallbackReturn.SUCCESS
 
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Release whatever the current state owns."""
-        self._release_active()
-        self._release_configured()
-        self.finalized = True
-        return TransitionCallbackReturn.SUCCESS
-
     def _release_active(self) -> None:
         for subscription in self._inputs:
             self.destroy_subscription(subscription)
         self._inputs = []
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
+        self._stop_worker()
         with self._raw_lock:
             self._raw.clear()
 
     def _release_configured(self) -> None:
-        for publisher in self._outputs.values():
-            self.destroy_lifecycle_publisher(publisher)
-        self._outputs = {}
+        self._destroy_outputs()
         self._chain = self._config = self._tf_message = None
 
     # ----------------------------------------------------------------- scans
-    def _on_descriptors(self, msg: PointCloud2) -> None:
-        """Executor thread: only hand the newest scan to the worker."""
-        self._stats.count('received')
-        if self._worker.mailbox.put((msg, monotonic_ms())):
-            self._stats.count('dropped')
-
     def _on_points(self, msg: PointCloud2) -> None:
         """Executor thread: keep the last raw clouds by stamp, for ICP."""
         with self._raw_lock:
