@@ -152,9 +152,15 @@ def fpfh_at(
 def fpfh_features(
     cloud: np.ndarray, radius: float, max_nn: int, normal_radius: float
 ) -> np.ndarray:
-    """Open3D FPFH (N,33) float32, L2-normalised, of every point of ``cloud`` (N,3)."""
+    """Open3D FPFH (N,33) float32, L2-normalised, of every point of ``cloud`` (N,3).
+
+    Normals point towards the sensor (the origin of the scan frame). Open3D leaves their sign to
+    its eigen solver, which does not turn with the cloud: on a KITTI scan and its yawed copy 38 %
+    of the FPFH descriptors differed by more than 0.1, none once oriented (docs/RESULTS.md).
+    """
     points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.astype(np.float64)))
     points.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(normal_radius, 30))
+    points.orient_normals_towards_camera_location(np.zeros(3))
     feature = o3d.pipelines.registration.compute_fpfh_feature(
         points, o3d.geometry.KDTreeSearchParamHybrid(radius, max_nn)
     )

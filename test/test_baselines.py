@@ -1,4 +1,4 @@
-"""ELF-3D (Kapur threshold, selection) and ISS (Open3D, index mapping) baselines."""
+"""ELF-3D (Kapur threshold, selection), ISS (Open3D, index mapping) and FPFH baselines."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import torch
 
 from skd_ros.detectors.elf import ElfDetector, kapur_score_threshold, kapur_threshold
 from skd_ros.detectors.iss import IssDetector, iss_indices
+from skd_ros.evaluation import fpfh_features, yaw_matrix
 from skd_ros.nn.featnet import FeatNet
 from skd_ros.pipeline import PipelineConfig
 
@@ -107,3 +108,19 @@ def test_elf_rejects_bad_layer():
 
 def test_kapur_constant_scores():
     assert math.isfinite(kapur_score_threshold(torch.ones(10)))
+
+
+def test_fpfh_does_not_change_when_the_scan_turns_about_the_sensor():
+    """Normals oriented to the sensor: Open3D's own sign flips under a yaw (38 % on KITTI)."""
+    from skd_ros.sim.config import SequenceConfig
+    from skd_ros.sim.sequence import Sequence
+
+    frame = next(iter(Sequence(SequenceConfig(seed=0, n_scans=1, azimuth_steps=512))))
+    points = frame.scan.xyz[np.linalg.norm(frame.scan.xyz, axis=1) < 25.0][::2]
+    turned = points @ yaw_matrix(2.3)[:3, :3].T.astype(np.float32)
+    before = fpfh_features(points, 1.0, 100, 0.5)
+    after = fpfh_features(turned, 1.0, 100, 0.5)
+    change = np.linalg.norm(before - after, axis=1)
+    # Measured: 2.8 % change by more than 0.1 (normals almost across the line of sight), 26.8 %
+    # with Open3D's unoriented normals.
+    assert np.median(change) < 1e-4 and (change > 0.1).mean() < 0.05

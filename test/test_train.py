@@ -13,7 +13,11 @@ from skd_ros.sim import PairSampler, SamplerConfig
 from skd_ros.tools.train import main as train_main
 from skd_ros.train.data import DataError, PairConfig, TripletSampler, load_real_scans
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, TrainError
-from skd_ros.train.losses import correspondence_nce, weighted_triplet_loss
+from skd_ros.train.losses import (
+    correspondence_nce,
+    orientation_equivariance,
+    weighted_triplet_loss,
+)
 
 TINY = PairConfig(support_points=2048, sample_points=1024, num_clusters=64)
 
@@ -39,6 +43,21 @@ def test_correspondence_nce_prefers_matching_rows():
     good = correspondence_nce(desc, desc, temperature=0.05)
     bad = correspondence_nce(desc, desc.roll(1, dims=1), temperature=0.05)
     assert good < bad
+
+
+def test_orientation_equivariance_is_zero_only_for_orientations_that_turn_with_the_yaw():
+    theta = torch.rand(2, 16, generator=torch.Generator().manual_seed(0)) * 6.28
+    anchor = torch.stack([theta.cos(), theta.sin()], dim=-1)
+    yaw = torch.tensor([0.7, -2.0])
+    rotation = torch.eye(3).repeat(2, 1, 1)
+    rotation[:, 0, 0], rotation[:, 0, 1] = yaw.cos(), -yaw.sin()
+    rotation[:, 1, 0], rotation[:, 1, 1] = yaw.sin(), yaw.cos()
+    turned = theta + yaw[:, None]
+    positive = torch.stack([turned.cos(), turned.sin()], dim=-1)
+    assert orientation_equivariance(anchor, positive, rotation) < 1e-6
+    assert orientation_equivariance(anchor, anchor, rotation) > 0.1  # does not turn
+    against = torch.stack([(theta - yaw[:, None]).cos(), (theta - yaw[:, None]).sin()], -1)
+    assert orientation_equivariance(anchor, against, rotation) > 0.1  # turns the wrong way
 
 
 def test_triplet_sampler_pose_maps_anchor_onto_positive():

@@ -125,6 +125,7 @@ def _fpfh_only_runner() -> Callable[[np.ndarray, np.ndarray], dict]:
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
             cloud = cloud.voxel_down_sample(0.2)
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(1.0, 30))
+            cloud.orient_normals_towards_camera_location(np.zeros(3))  # as evaluation.py
             return cloud
 
         cloud, *ms = timed(down)

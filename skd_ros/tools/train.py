@@ -41,6 +41,12 @@ def _add_featnet(sub: argparse._SubParsersAction) -> None:
         default=d.corr_weight,
         help='weight of the InfoNCE term on known correspondences (0: paper loss)',
     )
+    ap.add_argument(
+        '--orient-weight',
+        type=float,
+        default=d.orient_weight,
+        help='weight of the orientation-equivariance term (stage 2; 0: paper loss)',
+    )
     ap.add_argument('--support-points', type=int, default=p.support_points)
     ap.add_argument('--sample-points', type=int, default=p.sample_points)
     ap.add_argument('--num-clusters', type=int, default=p.num_clusters)
@@ -77,6 +83,7 @@ def _run_featnet(args: argparse.Namespace) -> None:
         val_triplets=args.val_triplets,
         margin=args.margin,
         corr_weight=args.corr_weight,
+        orient_weight=args.orient_weight,
         pair=pair,
     )
     out = train_featnet(cfg, resume=args.resume)

@@ -4,7 +4,8 @@ Stage 1 (``stage1_steps``): descriptor only, no attention, no orientation, small
 Stage 2: the detector is re-initialised and trained jointly (attention weights the triplet
 loss, regressed orientation rotates the neighbourhoods), with random yaw in [0, 2 pi).
 The positive cloud's keypoints are the anchor keypoints warped by the known pose; with
-``corr_weight`` > 0 a symmetric InfoNCE term over those exact correspondences is added.
+``corr_weight`` > 0 a symmetric InfoNCE term over those exact correspondences is added, with
+``orient_weight`` > 0 (stage 2) a term that asks the regressed orientation to turn with the yaw.
 Rank 0 writes ``<out>/checkpoint.pt`` (resumable), ``<out>/featnet.pt`` (weights only),
 ``<out>/log.jsonl`` (one line per step, plus validation lines) and ``<out>/config.json``.
 """
@@ -26,7 +27,11 @@ from tqdm import tqdm
 
 from skd_ros.nn.featnet import FeatNet, FeatNetConfig
 from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans, sim_samplers
-from skd_ros.train.losses import correspondence_nce, weighted_triplet_loss
+from skd_ros.train.losses import (
+    correspondence_nce,
+    orientation_equivariance,
+    weighted_triplet_loss,
+)
 
 HOLDOUT_SCANS = ('kitti_object_testing_000005', 'nuscenes_n015-2018-07-24-11-22-45+0800')
 
@@ -55,6 +60,7 @@ class FeatNetTrainConfig:
     val_triplets: int = 8
     margin: float = 0.2
     corr_weight: float = 0.0
+    orient_weight: float = 0.0
     temperature: float = 0.1
     pair: PairConfig = field(default_factory=PairConfig)
     model: FeatNetConfig = field(default_factory=FeatNetConfig)
@@ -67,8 +73,10 @@ class FeatNetTrainConfig:
                 raise TrainError(f'{name} must be >= 1, got {getattr(self, name)}')
         if self.lr <= 0 or self.max_minutes <= 0 or self.checkpoint_minutes <= 0:
             raise TrainError('lr, max_minutes and checkpoint_minutes must be > 0')
-        if self.stage1_steps < 0 or self.corr_weight < 0 or self.temperature <= 0:
-            raise TrainError('stage1_steps, corr_weight must be >= 0 and temperature > 0')
+        if min(self.stage1_steps, self.corr_weight, self.orient_weight) < 0:
+            raise TrainError('stage1_steps, corr_weight and orient_weight must be >= 0')
+        if self.temperature <= 0:
+            raise TrainError(f'temperature must be > 0, got {self.temperature}')
 
 
 class TripletObjective(nn.Module):
@@ -79,21 +87,25 @@ class TripletObjective(nn.Module):
         self.net, self.cfg = net, cfg
 
     def _run(self, support, centers, stage2: bool):
+        """-> descriptors, attention (None in stage 1), orientation (None in stage 1)."""
         if not stage2:
-            return self.net.describe(support, centers, None)['descriptor'], None
+            return self.net.describe(support, centers, None)['descriptor'], None, None
         det = self.net.detect(support, centers)
         desc = self.net.describe(support, centers, det['orientation'])['descriptor']
-        return desc, det['attention']
+        return desc, det['attention'], det['orientation']
 
     def forward(self, b: dict[str, torch.Tensor], stage2: bool) -> dict[str, torch.Tensor]:
         """Loss terms of one batch of triplets (stage 2: with attention and orientation)."""
         warped = b['anchor_centers'] @ b['R'].transpose(1, 2) + b['t'].unsqueeze(1)
-        anchor, attention = self._run(b['anchor_support'], b['anchor_centers'], stage2)
-        positive, _ = self._run(b['positive_support'], warped, stage2)
-        negative, _ = self._run(b['negative_support'], b['negative_centers'], stage2)
+        anchor, attention, orient_a = self._run(b['anchor_support'], b['anchor_centers'], stage2)
+        positive, _, orient_p = self._run(b['positive_support'], warped, stage2)
+        negative, _, _ = self._run(b['negative_support'], b['negative_centers'], stage2)
         out = weighted_triplet_loss(anchor, positive, negative, attention, self.cfg.margin)
         out['nce'] = correspondence_nce(anchor, positive, self.cfg.temperature)
         out['loss'] = out['triplet'] + self.cfg.corr_weight * out['nce']
+        if stage2:
+            out['orient'] = orientation_equivariance(orient_a, orient_p, b['R'])
+            out['loss'] = out['loss'] + self.cfg.orient_weight * out['orient']
         return out
 
 

@@ -1,4 +1,4 @@
-"""Losses for 3DFeat-Net: the weighted triplet of the paper, and an optional InfoNCE term."""
+"""Losses for 3DFeat-Net: the paper's weighted triplet; optional InfoNCE and orientation terms."""
 
 from __future__ import annotations
 
@@ -41,3 +41,20 @@ def correspondence_nce(anchor: torch.Tensor, warped: torch.Tensor, temperature: 
         F.cross_entropy(logits.flatten(0, 1), labels.flatten())
         + F.cross_entropy(logits.transpose(1, 2).flatten(0, 1), labels.flatten())
     )
+
+
+def orientation_equivariance(
+    anchor: torch.Tensor, positive: torch.Tensor, rotation: torch.Tensor
+) -> torch.Tensor:
+    """Mean ``1 - cos`` between positive orientations and anchor ones turned by the pose's yaw.
+
+    ``anchor``/``positive`` (B,M,2): unit (cos, sin) orientations regressed at the same physical
+    keypoints; ``rotation`` (B,3,3) maps anchor coordinates to positive ones. An orientation that
+    turns with the cloud (theta_p = theta_a + yaw) makes the rotated neighbourhoods, and so the
+    descriptors, yaw invariant: this supervises that directly from the known pose.
+    """
+    yaw = torch.atan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    cos, sin = yaw.cos()[:, None], yaw.sin()[:, None]
+    turned_x = cos * anchor[..., 0] - sin * anchor[..., 1]
+    turned_y = sin * anchor[..., 0] + cos * anchor[..., 1]
+    return (1.0 - (turned_x * positive[..., 0] + turned_y * positive[..., 1])).mean()
