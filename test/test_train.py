@@ -138,3 +138,21 @@ def test_two_step_training_writes_a_resumable_checkpoint(tmp_path):
     rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
     assert [r['step'] for r in rows] == [1, 2, 3]
     assert torch.load(out / 'checkpoint.pt', weights_only=False)['step'] == 3
+
+
+def test_self_consistency_of_a_scan_with_itself_is_perfect_and_a_yaw_costs(tmp_path):
+    from skd_ros.pipeline import Pipeline, PipelineConfig
+    from skd_ros.sim.config import SequenceConfig
+    from skd_ros.sim.sequence import Sequence
+    from skd_ros.train.validate import self_consistency
+
+    torch.manual_seed(0)
+    FeatNet().save(tmp_path / 'untrained.pt')
+    config = PipelineConfig(
+        num_keypoints=64, num_candidates=1024, featnet_weights=str(tmp_path / 'untrained.pt')
+    )
+    pipeline = Pipeline(config)
+    points = next(iter(Sequence(SequenceConfig(seed=0, n_scans=1, azimuth_steps=512)))).scan.xyz
+    assert self_consistency(pipeline, points, 0.0, (0.0, 0.0, 0.0)) == (1.0, 1.0)
+    rep, ms = self_consistency(pipeline, points, 1.1, (0.0, 0.0, 0.0))
+    assert 0.0 < rep < 1.0 and 0.0 <= ms < 1.0  # untrained: neither invariant nor useless
