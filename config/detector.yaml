@@ -5,7 +5,7 @@
 skd_detector:
   ros__parameters:
     autostart: true             # configure + activate on start; false: wait for `ros2 lifecycle set`
-    detector: featnet           # one of the registered detectors (today: featnet, random)
+    detector: featnet           # featnet, skd, skd_nms, random, saliency, elf, iss
     num_keypoints: 512          # keypoints per scan (at most)
     score_threshold: 0.0        # keep keypoints whose score is at least this
     nms_radius: 0.5             # m, non-maximum suppression radius (0: off)
@@ -16,6 +16,7 @@ skd_detector:
     num_candidates: 8192        # points scored per scan
     device: cpu                 # cpu | cuda | cuda:N
     featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt
+    skd_weights: ''             # empty: the shipped skd_ros/weights/skd.pt (skd, skd_nms)
     seed: 0
     frame_id: ''                # empty: copy the input frame
     max_input_points: 1000000   # larger clouds are randomly subsampled first (warned, counted)

@@ -434,6 +434,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--max-pairs', type=int, default=None)
     parser.add_argument('--device', default='cpu')
     parser.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
+    parser.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
     parser.add_argument('--num-candidates', type=int, default=PipelineConfig.num_candidates)
     parser.add_argument('--seed', type=int, default=0, help='pipeline and RANSAC seed')
     parser.add_argument('--icp', action='store_true', help='also report ICP-refined poses')
@@ -450,6 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         pipeline=PipelineConfig(
             device=args.device,
             featnet_weights=args.weights,
+            skd_weights=args.skd_weights,
             num_candidates=args.num_candidates,
             seed=args.seed,
         ),

@@ -43,6 +43,7 @@ class PipelineConfig:
     num_candidates: int = 8192  # points at which attention/saliency is evaluated
     device: str = 'cpu'
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
+    skd_weights: str | None = None  # None: the shipped skd_ros/weights/skd.pt (skd detectors)
     seed: int = 0
 
     def validate(self) -> PipelineConfig:
@@ -68,24 +69,27 @@ class PipelineConfig:
             _fail('device', self.device, "'cpu', 'cuda' or 'cuda:N'")
         if self.device.startswith('cuda') and not torch.cuda.is_available():
             _fail('device', self.device, "'cpu' (CUDA is not available here)")
-        if self.featnet_weights is not None and not Path(self.featnet_weights).is_file():
-            _fail('featnet_weights', self.featnet_weights, 'an existing weights file or None')
+        for name in ('featnet_weights', 'skd_weights'):
+            value = getattr(self, name)
+            if value is not None and not Path(value).is_file():
+                _fail(name, value, 'an existing weights file or None')
         return self
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PipelineConfig:
         """Build and validate from a YAML/ROS-parameter dict; unknown keys are an error.
 
-        An empty string for ``featnet_weights`` means the shipped weights (ROS parameters cannot
-        be None). Integers given for float fields are accepted.
+        An empty string for ``featnet_weights`` or ``skd_weights`` means the shipped weights (ROS
+        parameters cannot be None). Integers given for float fields are accepted.
         """
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(values) - set(known))
         if unknown:
             raise ConfigError(f'unknown pipeline parameter(s) {unknown}; known: {sorted(known)}')
         values = dict(values)
-        if values.get('featnet_weights') == '':
-            values['featnet_weights'] = None
+        for name in ('featnet_weights', 'skd_weights'):
+            if values.get(name) == '':
+                values[name] = None
         for name, value in values.items():
             if (
                 known[name].type == 'float'

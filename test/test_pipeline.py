@@ -53,6 +53,7 @@ def _scene(n: int = 6000, seed: int = 0) -> np.ndarray:
         ('seed', -1),
         ('device', 'tpu'),
         ('featnet_weights', '/no/such/file.pt'),
+        ('skd_weights', '/no/such/skd.pt'),
     ],
 )
 def test_validate_names_the_field_and_value(field, value):
@@ -67,10 +68,11 @@ def test_validate_range_order():
 
 def test_from_dict_for_yaml_and_ros_parameters():
     config = PipelineConfig.from_dict(
-        {'detector': 'random', 'voxel_size': 1, 'featnet_weights': ''}
+        {'detector': 'random', 'voxel_size': 1, 'featnet_weights': '', 'skd_weights': ''}
     )
     assert config.detector == 'random' and config.voxel_size == 1.0
     assert isinstance(config.voxel_size, float) and config.featnet_weights is None
+    assert config.skd_weights is None
     with pytest.raises(ConfigError, match='unknown pipeline parameter.*voxel'):
         PipelineConfig.from_dict({'voxel': 0.2})
 

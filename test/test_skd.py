@@ -11,6 +11,7 @@ import torch
 from conftest import shared_data
 
 from skd_ros.datasets.kitti import read_bin
+from skd_ros.detectors import make_detector
 from skd_ros.detectors.skd import SaliencyDetector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
 from skd_ros.nn.saliency import compute_saliency, median_weighted_score
@@ -128,6 +129,9 @@ def test_skd_weights_roundtrip_and_errors(tmp_path: Path):
     net.save(path, file_sha256(featnet), step=1)
     loaded = SkdNet.load(path, featnet)
     assert loaded.config == net.config and loaded.metadata['step'] == 1
+    config = PipelineConfig(detector='skd', featnet_weights=str(featnet), skd_weights=str(path))
+    detector = make_detector('skd', config.validate())  # the pipeline's skd_weights
+    assert detector.net.config == net.config and detector.net.metadata['step'] == 1
     other = tmp_path / 'other.pt'
     torch.manual_seed(1)
     FeatNet().save(other)

@@ -15,7 +15,6 @@ yields the descriptors, which go to the pipeline with the selection.
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
@@ -63,9 +62,10 @@ class SkdDetector(Detector):
     name = 'skd'
     use_nms = False
 
-    def __init__(self, config: PipelineConfig, weights: str | Path = DEFAULT_SKD_WEIGHTS) -> None:
+    def __init__(self, config: PipelineConfig) -> None:
         super().__init__(config)
         featnet = config.featnet_weights or DEFAULT_WEIGHTS
+        weights = config.skd_weights or DEFAULT_SKD_WEIGHTS
         with warnings.catch_warnings():
             warnings.simplefilter('always')
             self.net = SkdNet.load(weights, featnet, strict_featnet=False, device=config.device)

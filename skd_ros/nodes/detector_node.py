@@ -110,6 +110,7 @@ PIPELINE_PARAMETERS: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     'device': ("torch device: 'cpu' or 'cuda'", {}),
     'featnet_weights': ('3DFeat-Net weights file; empty: the shipped weights', {}),
+    'skd_weights': ('SKD weights file (skd detectors); empty: the shipped weights', {}),
     'seed': ('random seed (sampling, random detector)', {}),
 }
 
@@ -138,7 +139,7 @@ class DetectorNode(ScanNode):
         defaults = PipelineConfig()
         for name, (description, ranges) in PIPELINE_PARAMETERS.items():
             value = getattr(defaults, name)
-            if name == 'featnet_weights' and value is None:
+            if name in ('featnet_weights', 'skd_weights') and value is None:
                 value = ''
             self.declare_parameter(
                 name, value, ParameterDescriptor(description=description, **ranges)

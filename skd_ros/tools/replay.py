@@ -71,6 +71,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--max-pairs', type=int, default=None)
     p.add_argument('--voxel-size', type=float, default=PipelineConfig.voxel_size)
     p.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
+    p.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
     p.add_argument('--out', default='results', help='parent folder of the run folders')
     p.add_argument('--write-bag', help='also write OUT.mcap: clouds + keypoint topics')
     p.add_argument('--resume', help='continue the run in this folder (ignores other options)')
@@ -95,6 +96,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         pipeline=PipelineConfig(
             device=args.device,
             featnet_weights=args.weights,
+            skd_weights=args.skd_weights,
             voxel_size=args.voxel_size,
             seed=args.seed,
         ),
