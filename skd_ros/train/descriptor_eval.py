@@ -10,8 +10,9 @@ floor) and Open3D FPFH (the classical reference), all on the same clusters.
 Protocol
 1. Pairs: ``PairSampler(SamplerConfig(seed=S + w, world=WORLD_STYLES[w], positive_max_m=5,
    negative_min_m=None, n_worlds=1))``; pair k goes to world style ``w = k % 3`` (urban, suburban,
-   sparse) as that sampler's pair ``k // 3``. The featnet never saw simulated data, so every seed
-   is held out; the default S = 1000 is far from the seeds tests and training code use (0-12).
+   sparse) as that sampler's pair ``k // 3``. Training draws simulated pairs from sampler seeds
+   0-2 only (``skd_ros.train.data.SIM_SOURCES``); world seeds derive from the sampler seed, so
+   the default S = 1000 gives worlds that neither training nor the tests (seeds 0-12) use.
 2. Two conditions per pair, on the same simulated scans: ``yaw``: the raw source cloud is
    rotated about z by a uniform yaw (``default_rng([S, 0xDE5C, k])``) and the ground truth
    updated; ``no_yaw``: yaw 0. Both clouds are then preprocessed as the pipeline does
