@@ -72,9 +72,28 @@ class LinearBN(nn.Module):
             return self.bn(self.linear(x).reshape(-1, self.linear.out_features)).reshape(
                 *x.shape[:-1], -1
             )
+        weight, bias = self._folded()
+        return F.linear(x, weight, bias)
+
+    def affine_concat(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+        """``affine(cat([x, pooled.expand_as(x)], -1))`` without building the concatenation.
+
+        ``pooled`` (..., 1, c) is the same for every sample: its half of the matrix product runs
+        once per centre instead of once per sample (3DFeat-Net's tiled max-pool feature).
+        """
+        c = x.shape[-1]
+        if self.training:
+            weight = self.linear.weight
+            y = F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:])
+            return self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)
+        weight, bias = self._folded()
+        return F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:], bias)
+
+    def _folded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Linear weight and bias with the batch norm's running statistics folded in."""
         scale = self.bn.weight * torch.rsqrt(self.bn.running_var + self.bn.eps)
         bias = self.bn.bias - self.bn.running_mean * scale
-        return F.linear(x, self.linear.weight * scale.unsqueeze(1), bias)
+        return self.linear.weight * scale.unsqueeze(1), bias
 
 
 def _mlp(channels: list[int], momentum: float) -> nn.Sequential:
@@ -176,9 +195,10 @@ class FeatNet(nn.Module):
         for layer in self.desc_mlp1:
             x = layer(x)
             acts.append(x)
-        pooled = x.amax(dim=2, keepdim=True).expand_as(x)
-        x = torch.cat([x, pooled], dim=-1)
-        for layer in self.desc_mlp2:
+        first, *rest = self.desc_mlp2  # its input: [x, max over samples of x] per sample
+        x = F.relu(first.affine_concat(x, x.amax(dim=2, keepdim=True)), inplace=True)
+        acts.append(x)
+        for layer in rest:
             x = layer(x)
             acts.append(x)
         x = self.desc_out(x.amax(dim=2))
