@@ -38,6 +38,7 @@ def sim_run(sim_bag, tmp_path_factory):
     bag = out / 'keypoints.mcap'
     args = [str(sim_bag), '--gt-topic', ODOM, '--detectors', 'random', '--reference',
             'random+fpfh', '--num-keypoints', '64', '--voxel-size', VOXEL, '--out', str(out),
+            '--num-candidates', '1500',
             '--write-bag', str(bag), '--no-progress']  # fmt: skip
     assert replay_main(args) == 0
     return out / 'latest', bag
@@ -73,6 +74,7 @@ def test_results_folder_has_the_documented_files_and_shape(sim_run):
     assert 0 <= reg['success_rate'] <= 1 and set(reg['rte_m']) == {'mean', 'std'}
     assert set(entry['time_ms']) == {'detect', 'describe', 'ransac'}
     assert '| ours: drive | random + FPFH | 64 |' in (run / 'summary.md').read_text()
+    assert 'num_candidates: 1500' in (run / 'config.yaml').read_text()
 
 
 def test_numbers_match_a_direct_call_of_the_metrics(sim_bag, sim_run):

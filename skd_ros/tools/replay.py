@@ -70,6 +70,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--seed', type=int, default=0, help='pipeline, RANSAC and yaw seed')
     p.add_argument('--max-pairs', type=int, default=None)
     p.add_argument('--voxel-size', type=float, default=PipelineConfig.voxel_size)
+    p.add_argument(
+        '--num-candidates',
+        type=int,
+        default=PipelineConfig.num_candidates,
+        help='points scored per scan by the featnet/saliency/skd detectors',
+    )
     p.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
     p.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
     p.add_argument('--out', default='results', help='parent folder of the run folders')
@@ -98,6 +104,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
             featnet_weights=args.weights,
             skd_weights=args.skd_weights,
             voxel_size=args.voxel_size,
+            num_candidates=args.num_candidates,
             seed=args.seed,
         ),
         ransac=RansacConfig(seed=args.seed),
