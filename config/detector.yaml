@@ -5,7 +5,7 @@
 skd_detector:
   ros__parameters:
     autostart: true             # configure + activate on start; false: wait for `ros2 lifecycle set`
-    detector: featnet           # featnet, skd, skd_nms, random, saliency, elf, iss
+    detector: skd               # skd, skd_nms, featnet, random, saliency, elf, iss
     num_keypoints: 512          # keypoints per scan (at most)
     score_threshold: 0.0        # keep keypoints whose score is at least this
     nms_radius: 0.5             # m, non-maximum suppression radius (0: off)
@@ -13,7 +13,7 @@ skd_detector:
     min_range: 0.0              # m
     max_range: 80.0             # m
     max_points: 32768           # random subsample after voxelisation
-    num_candidates: 8192        # points scored per scan
+    num_candidates: 4096        # points scored per scan (SKD is trained at 4096)
     device: cpu                 # cpu | cuda | cuda:N
     featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt
     skd_weights: ''             # empty: the shipped skd_ros/weights/skd.pt (skd, skd_nms)

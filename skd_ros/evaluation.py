@@ -426,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--pairs-file', default='pairs_refined.txt')
     parser.add_argument(
         '--detectors',
-        default='featnet,random',
+        default='skd,featnet,random',
         help='comma list of detector names, each optionally +fpfh',
     )
     parser.add_argument('--num-keypoints', default='512', help='comma list of K')

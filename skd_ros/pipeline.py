@@ -32,7 +32,7 @@ class ConfigError(ValueError):
 class PipelineConfig:
     """Every knob of the pipeline; ``validate()`` is the one place that checks them."""
 
-    detector: str = 'featnet'
+    detector: str = 'skd'
     num_keypoints: int = 512
     score_threshold: float = 0.0  # absolute floor on the detector score
     nms_radius: float = 0.5  # m; 0 disables NMS (detectors that use it)
@@ -40,7 +40,7 @@ class PipelineConfig:
     min_range: float = 0.0  # m
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
     max_points: int = 32_768  # cap after voxelisation (a KITTI scan has ~32k voxels)
-    num_candidates: int = 8192  # points at which attention/saliency is evaluated
+    num_candidates: int = 4096  # points scored by attention/saliency (SKD is trained at 4096)
     device: str = 'cpu'
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
     skd_weights: str | None = None  # None: the shipped skd_ros/weights/skd.pt (skd detectors)

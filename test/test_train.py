@@ -149,7 +149,10 @@ def test_self_consistency_of_a_scan_with_itself_is_perfect_and_a_yaw_costs(tmp_p
     torch.manual_seed(0)
     FeatNet().save(tmp_path / 'untrained.pt')
     config = PipelineConfig(
-        num_keypoints=64, num_candidates=1024, featnet_weights=str(tmp_path / 'untrained.pt')
+        detector='featnet',
+        num_keypoints=64,
+        num_candidates=1024,
+        featnet_weights=str(tmp_path / 'untrained.pt'),
     )
     pipeline = Pipeline(config)
     points = next(iter(Sequence(SequenceConfig(seed=0, n_scans=1, azimuth_steps=512)))).scan.xyz

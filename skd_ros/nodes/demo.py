@@ -32,6 +32,7 @@ from skd_ros.cloud import create_cloud, points_from_xyz
 from skd_ros.datasets import DatasetError, open_dataset
 from skd_ros.datasets._geometry import invert_pose, matrix_from_pose_msg
 from skd_ros.nodes.messages import descriptors_from_cloud
+from skd_ros.pipeline import PipelineConfig
 from skd_ros.registration import pose_errors
 
 START_TIMEOUT_S = 180.0  # torch import and model load on a busy 2-core machine
@@ -57,9 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--gt-topic', default=None, help='pose topic of a bag (ground truth)')
     parser.add_argument('--out', default='build/demo', help='folder for the picture')
     parser.add_argument('--scans', type=int, default=None, help='use the first N scans')
-    parser.add_argument('--detector', default='featnet')
+    parser.add_argument('--detector', default='skd')
     parser.add_argument('--num-keypoints', type=int, default=256)
-    parser.add_argument('--num-candidates', type=int, default=2048)
+    parser.add_argument('--num-candidates', type=int, default=PipelineConfig.num_candidates)
     args = parser.parse_args(argv)
     options = {} if args.gt_topic is None else {'pose_topic': args.gt_topic}
     try:

@@ -2,7 +2,7 @@
 
     skd_replay INPUT [--topic T] [--pairs FILE | --gt-topic T | --poses FILE]
         [--pair-mode consecutive|within:METRES|every:N] [--random-yaw]
-        [--detectors featnet,random] [--num-keypoints 128,256,512,1024] [--device cpu|cuda]
+        [--detectors skd,featnet,random] [--num-keypoints 128,256,512,1024] [--device cpu|cuda]
         [--workers N] [--out DIR] [--write-bag OUT.mcap] [--resume RUN_DIR]
 
 INPUT: a rosbag2 (folder, .mcap, .db3), a ROS1 .bag, a KITTI-style folder, a 3DFeat-Net folder
@@ -61,7 +61,7 @@ def parser() -> argparse.ArgumentParser:
     truth.add_argument('--poses', help='KITTI-format poses file, sensor frame, one per scan')
     p.add_argument('--pair-mode', default='consecutive', help='consecutive, within:M, every:N')
     p.add_argument('--random-yaw', action='store_true', help='rotate each source by a random yaw')
-    p.add_argument('--detectors', default='featnet,random', help='comma list of detectors')
+    p.add_argument('--detectors', default='skd,featnet,random', help='comma list of detectors')
     p.add_argument('--reference', default='iss+fpfh',
                    help="classical reference row(s), comma list, or 'none'")  # fmt: skip
     p.add_argument('--num-keypoints', default='128,256,512,1024', help='comma list of K')

@@ -166,7 +166,7 @@ def evaluate(config: DescriptorEvalConfig, progress: bool = True) -> dict:
     """Run the protocol of the module docstring; returns the JSON-ready results."""
     config.validate()
     start = time.perf_counter()
-    pipeline = Pipeline(PipelineConfig(featnet_weights=config.weights))
+    pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=config.weights))
     torch.manual_seed(0)
     untrained = FeatNet().eval()
     fpfh = _fpfh_describer(config)

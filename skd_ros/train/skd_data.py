@@ -116,7 +116,8 @@ def build_cache(
     torch.set_num_threads(config.threads)
     out = cache_dir(config)
     out.mkdir(parents=True, exist_ok=True)
-    pipeline = Pipeline(PipelineConfig(featnet_weights=config.featnet_weights))
+    # the preprocessing and the 3DFeat-Net only: no detector weights to load
+    pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=config.featnet_weights))
     model = pipeline.model
     scans = load_real_scans(Path(config.real_root))
     names = sorted(scans)

@@ -7,9 +7,10 @@ On the held-out real scans (never trained on), for each weights file (or ``rando
   regressed orientation (what training logs as ``val_match_1m``);
 - orientation error: how far the orientation regressed at a keypoint of the positive is from
   the anchor's turned by the pose's yaw (mean ``1 - cos`` and degrees; 0 is equivariant);
-- self-consistency of the ``featnet`` pipeline (K = 512): each scan against itself moved by a
-  0.1 m shift (a different voxel grid) or by a 1.1 rad yaw; keypoint repeatability at 0.5 m and
-  matching score at 1 m. An ideal yaw-invariant pipeline scores the same on both.
+- self-consistency of the ``featnet`` pipeline (K = 512, 8192 candidates): each scan against
+  itself moved by a 0.1 m shift (a different voxel grid) or by a 1.1 rad yaw; keypoint
+  repeatability at 0.5 m and matching score at 1 m. An ideal yaw-invariant pipeline scores the
+  same on both.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ def main(argv: list[str] | None = None) -> None:
               f'orientation error 1-cos {error:.3f} (~{degrees:.0f} deg)')  # fmt: skip
         if name == 'random-init':
             continue
-        pipeline = Pipeline(PipelineConfig(num_keypoints=512, featnet_weights=name))
+        config = PipelineConfig('featnet', 512, num_candidates=8192, featnet_weights=name)
+        pipeline = Pipeline(config)
         for move, (yaw, shift) in MOVES.items():
             rows = [self_consistency(pipeline, points, yaw, shift) for points in scans.values()]
             rep, ms = np.mean(rows, axis=0)
