@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -415,6 +416,30 @@ def format_table(results: dict) -> str:
     return '\n'.join(lines)
 
 
+def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the pipeline options every evaluation command line shares (see ``pipeline_from``)."""
+    parser.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
+    parser.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
+    parser.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
+    parser.add_argument(
+        '--num-candidates',
+        type=int,
+        default=PipelineConfig.num_candidates,
+        help='points scored per scan by the featnet/saliency/skd detectors',
+    )
+
+
+def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
+    """Build the ``PipelineConfig`` of ``add_pipeline_arguments``' options, plus ``fields``."""
+    return PipelineConfig(
+        device=args.device,
+        featnet_weights=args.weights,
+        skd_weights=args.skd_weights,
+        num_candidates=args.num_candidates,
+        **fields,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: parse, evaluate, print the table, optionally write JSON."""
     parser = argparse.ArgumentParser(
@@ -432,10 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--num-keypoints', default='512', help='comma list of K')
     parser.add_argument('--yaw-seed', type=int, default=0)
     parser.add_argument('--max-pairs', type=int, default=None)
-    parser.add_argument('--device', default='cpu')
-    parser.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
-    parser.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
-    parser.add_argument('--num-candidates', type=int, default=PipelineConfig.num_candidates)
+    add_pipeline_arguments(parser)
     parser.add_argument('--seed', type=int, default=0, help='pipeline and RANSAC seed')
     parser.add_argument('--icp', action='store_true', help='also report ICP-refined poses')
     parser.add_argument('--output', default=None, help='write the results JSON here')
@@ -448,13 +470,7 @@ def main(argv: list[str] | None = None) -> int:
         pairs_file=args.pairs_file,
         yaw_seed=args.yaw_seed,
         max_pairs=args.max_pairs,
-        pipeline=PipelineConfig(
-            device=args.device,
-            featnet_weights=args.weights,
-            skd_weights=args.skd_weights,
-            num_candidates=args.num_candidates,
-            seed=args.seed,
-        ),
+        pipeline=pipeline_from(args, seed=args.seed),
         ransac=RansacConfig(seed=args.seed),
         icp=args.icp,
     )

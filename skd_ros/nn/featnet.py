@@ -69,9 +69,7 @@ class LinearBN(nn.Module):
     def affine(self, x: torch.Tensor) -> torch.Tensor:
         """Linear + BatchNorm without the ReLU (callers that max-pool apply it after the max)."""
         if self.training:
-            return self.bn(self.linear(x).reshape(-1, self.linear.out_features)).reshape(
-                *x.shape[:-1], -1
-            )
+            return self._batch_norm(self.linear(x))
         weight, bias = self._folded()
         return F.linear(x, weight, bias)
 
@@ -84,10 +82,13 @@ class LinearBN(nn.Module):
         c = x.shape[-1]
         if self.training:
             weight = self.linear.weight
-            y = F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:])
-            return self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)
+            return self._batch_norm(F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:]))
         weight, bias = self._folded()
         return F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:], bias)
+
+    def _batch_norm(self, y: torch.Tensor) -> torch.Tensor:
+        """Training-mode BatchNorm1d over every leading position of ``y`` (..., c_out)."""
+        return self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)
 
     def _folded(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Linear weight and bias with the batch norm's running statistics folded in."""

@@ -25,7 +25,12 @@ from pathlib import Path
 
 from skd_ros.datasets import DatasetError
 from skd_ros.detectors import UnknownDetectorError
-from skd_ros.evaluation import EvaluationConfig, evaluate_pairs
+from skd_ros.evaluation import (
+    EvaluationConfig,
+    add_pipeline_arguments,
+    evaluate_pairs,
+    pipeline_from,
+)
 from skd_ros.pipeline import ConfigError, PipelineConfig
 from skd_ros.registration import RansacConfig
 from skd_ros.replay import (
@@ -65,19 +70,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--reference', default='iss+fpfh',
                    help="classical reference row(s), comma list, or 'none'")  # fmt: skip
     p.add_argument('--num-keypoints', default='128,256,512,1024', help='comma list of K')
-    p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
     p.add_argument('--workers', type=int, default=1, help='threads over pairs')
     p.add_argument('--seed', type=int, default=0, help='pipeline, RANSAC and yaw seed')
     p.add_argument('--max-pairs', type=int, default=None)
     p.add_argument('--voxel-size', type=float, default=PipelineConfig.voxel_size)
-    p.add_argument(
-        '--num-candidates',
-        type=int,
-        default=PipelineConfig.num_candidates,
-        help='points scored per scan by the featnet/saliency/skd detectors',
-    )
-    p.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
-    p.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
+    add_pipeline_arguments(p)
     p.add_argument('--out', default='results', help='parent folder of the run folders')
     p.add_argument('--write-bag', help='also write OUT.mcap: clouds + keypoint topics')
     p.add_argument('--resume', help='continue the run in this folder (ignores other options)')
@@ -99,14 +96,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
     evaluation = EvaluationConfig(
         methods=methods,
         num_keypoints=num_keypoints,
-        pipeline=PipelineConfig(
-            device=args.device,
-            featnet_weights=args.weights,
-            skd_weights=args.skd_weights,
-            voxel_size=args.voxel_size,
-            num_candidates=args.num_candidates,
-            seed=args.seed,
-        ),
+        pipeline=pipeline_from(args, voxel_size=args.voxel_size, seed=args.seed),
         ransac=RansacConfig(seed=args.seed),
         workers=args.workers,
     )

@@ -195,12 +195,7 @@ class TripletSampler:
         negative = self._cloud(self.scans[self.names[n]] @ rot_n.T + s_n, 1.0)
         r = rot_p @ rot_a.T
         t = s_p - rot_p @ centre - r @ s_a
-        out = {}
-        for key, cloud in (('anchor', anchor), ('positive', positive), ('negative', negative)):
-            out[f'{key}_support'], out[f'{key}_centers'] = self._finish(cloud)
-        out['R'] = r.astype(np.float32)
-        out['t'] = t.astype(np.float32)
-        return out
+        return self._triplet(anchor, positive, negative, r, t)
 
     def _sim_sample(self) -> dict[str, np.ndarray]:
         """Draw a triplet from a simulated pair: two sweeps of one place and a far one."""
@@ -216,10 +211,17 @@ class TripletSampler:
         t = rot_p @ t0 + s_p - r @ s_a
         seen = _cells(positive, self.config.overlap_cell_m)
         overlap = np.isin(_cells(anchor @ r.T + t, self.config.overlap_cell_m), seen)
+        return self._triplet(anchor, positive, negative, r, t, overlap)
+
+    def _triplet(self, anchor, positive, negative, r, t, anchor_mask=None) -> dict:
+        """Support/centres of the three clouds (in that order) and the pose x_p = R x_a + t."""
         out = {}
-        out['anchor_support'], out['anchor_centers'] = self._finish(anchor, overlap)
-        out['positive_support'], out['positive_centers'] = self._finish(positive)
-        out['negative_support'], out['negative_centers'] = self._finish(negative)
+        for key, cloud, mask in (
+            ('anchor', anchor, anchor_mask),
+            ('positive', positive, None),
+            ('negative', negative, None),
+        ):
+            out[f'{key}_support'], out[f'{key}_centers'] = self._finish(cloud, mask)
         out['R'] = r.astype(np.float32)
         out['t'] = t.astype(np.float32)
         return out

@@ -22,6 +22,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from skd_ros.evaluation import yaw_matrix
 from skd_ros.nn.featnet import FeatNet
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans
@@ -42,8 +43,7 @@ def orientation_error(net: FeatNet, batch: dict[str, torch.Tensor]) -> float:
 
 def self_consistency(pipeline: Pipeline, points: np.ndarray, yaw: float, shift) -> tuple:
     """(repeatability @0.5 m, matching score @1 m) of ``points`` against a moved copy."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    rotation = yaw_matrix(yaw)[:3, :3].astype(np.float32)
     shift = np.asarray(shift, np.float32)
     first = pipeline.run(points)
     second = pipeline.run(points @ rotation.T + shift)
