@@ -40,6 +40,7 @@ from skd_ros.metrics import (
     registration_table,
     repeatability,
 )
+from skd_ros.nn.saliency import memoised
 from skd_ros.pipeline import ConfigError, Keypoints, Pipeline, PipelineConfig
 from skd_ros.registration import RansacConfig, pose_errors, refine_icp, register
 
@@ -211,7 +212,7 @@ def evaluate_pairs(
         method, n = unit
         return worker.pair_rows(method, n, pairs[n])
 
-    with ThreadPoolExecutor(max_workers=config.workers) as pool:
+    with memoised(), ThreadPoolExecutor(max_workers=config.workers) as pool:
         for new_rows in pool.map(run, units):
             for row in new_rows:
                 rows[(row['method'], row['k'], row['pair'])] = row

@@ -14,7 +14,7 @@ from skd_ros.datasets.kitti import read_bin
 from skd_ros.detectors import make_detector
 from skd_ros.detectors.skd import SaliencyDetector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
-from skd_ros.nn.saliency import compute_saliency, median_weighted_score
+from skd_ros.nn.saliency import cached_saliency, compute_saliency, median_weighted_score, memoised
 from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, PCA, SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig, ContextNet, XConv
 from skd_ros.pipeline import Pipeline, PipelineConfig
@@ -192,3 +192,20 @@ def test_skd_detector_on_kitti_scan_with_shipped_weights():
     assert np.all(np.diff(found.score) <= 0)
     assert found.index.max() < len(points) and np.unique(found.index).size == 128
     assert np.isfinite(found.descriptor).all()
+
+
+def test_saliency_is_memoised_only_inside_memoised():
+    """A live node never sees a cloud twice: only evaluations memoise the saliency."""
+    torch.manual_seed(0)
+    model = FeatNet().eval()
+    cloud = torch.rand(400, 3) * 10
+    candidates = torch.arange(0, 400, 4)
+    first = cached_saliency(model, cloud, candidates)
+    assert cached_saliency(model, cloud, candidates) is not first
+    with memoised():
+        inside = cached_saliency(model, cloud, candidates)
+        assert cached_saliency(model, cloud, candidates, layers=(3,)) is inside
+        with memoised():  # nested blocks share the memo
+            assert cached_saliency(model, cloud, candidates) is inside
+    assert cached_saliency(model, cloud, candidates) is not inside
+    torch.testing.assert_close(inside.score[4], first.score[4])

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -32,7 +34,7 @@ from skd_ros.nn.featnet import FeatNet
 LAYERS = (1, 2, 3, 4)
 MODES = ('center', 'points')
 CACHE_SIZE = 32
-_cache: OrderedDict[tuple, SaliencyResult] = OrderedDict()
+_memo: list[OrderedDict[tuple, SaliencyResult]] = []  # the active memo, inside ``memoised()``
 
 
 @dataclass
@@ -134,6 +136,21 @@ def _fingerprint(*tensors: torch.Tensor) -> str:
     return digest.hexdigest()
 
 
+@contextmanager
+def memoised() -> Iterator[None]:
+    """Let ``cached_saliency`` memoise its results inside this block (nested blocks share one).
+
+    For evaluations, which run several saliency detectors on the same clouds. Outside it every
+    call computes: a live stream never repeats a cloud, so a memo would only cost the hashing,
+    the memory and, on a repeated test cloud, a detector that looks faster than it is.
+    """
+    _memo.append(_memo[-1] if _memo else OrderedDict())
+    try:
+        yield
+    finally:
+        _memo.pop()
+
+
 def cached_saliency(
     model: FeatNet,
     cloud: torch.Tensor,
@@ -141,7 +158,7 @@ def cached_saliency(
     mode: str = 'center',
     layers: tuple[int, ...] = LAYERS,
 ) -> SaliencyResult:
-    """``compute_saliency``, memoised on (weights, cloud, candidates, mode).
+    """``compute_saliency``, memoised on (weights, cloud, candidates, mode) inside ``memoised()``.
 
     Detectors that share the saliency (``saliency``, ``elf``, ``skd``, the layer sweep) and
     repeated calls on the same cloud with another K (the evaluation) then pay for it once: a
@@ -149,16 +166,19 @@ def cached_saliency(
     pass, so a detector that needs one asks for one (``skd``). The last ``CACHE_SIZE`` results
     are kept.
     """
+    if not _memo:
+        return compute_saliency(model, cloud, candidates, layers, mode)
+    cache = _memo[-1]
     key = (
         mode,
         _fingerprint(model.desc_out.linear.weight, model.desc_mlp1[0].linear.weight),
         _fingerprint(cloud, candidates),
     )
-    if key in _cache and set(layers) <= set(_cache[key].score):
-        _cache.move_to_end(key)
-        return _cache[key]
+    if key in cache and set(layers) <= set(cache[key].score):
+        cache.move_to_end(key)
+        return cache[key]
     result = compute_saliency(model, cloud, candidates, layers, mode)
-    _cache[key] = result
-    while len(_cache) > CACHE_SIZE:
-        _cache.popitem(last=False)
+    cache[key] = result
+    while len(cache) > CACHE_SIZE:
+        cache.popitem(last=False)
     return result

@@ -69,7 +69,6 @@ def timed(fn: Callable[[], object]) -> tuple[object, float, float]:
 def make_runner(method: str, k: int, device: str) -> Callable[[np.ndarray, np.ndarray], dict]:
     """Return a function (target, source points) -> {stage: (wall ms, cpu ms)}."""
     from skd_ros.evaluation import fpfh_features
-    from skd_ros.nn import saliency
     from skd_ros.pipeline import Pipeline, PipelineConfig
     from skd_ros.registration import RansacConfig, match_descriptors, ransac
 
@@ -99,7 +98,6 @@ def make_runner(method: str, k: int, device: str) -> Callable[[np.ndarray, np.nd
         return cloud[index], features
 
     def run(target: np.ndarray, source: np.ndarray) -> dict:
-        saliency._cache.clear()  # noqa: SLF001 - time the saliency, not its memo of the last run
         t: dict = {}
         target_xyz, target_desc = keypoints(target, t)
         source_xyz, source_desc = keypoints(source, t)
