@@ -1,20 +1,25 @@
 """skd_train adapt: the whole command on a tiny simulated bag, interrupted and resumed; bad input.
 
+The simulator's poses given with --poses instead of KISS-ICP: the same run less the odometry.
 The bags are real rosbag2 mcap files written by skd_simulate or BagWriter and read back through
 the project's readers; training runs real steps (few, on small clouds: TINY).
 """
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from skd_ros.cloud import points_from_xyz
 from skd_ros.datasets import BagWriter, open_dataset
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS
+from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
-from skd_ros.train import adapt
+from skd_ros.train import adapt, adapt_data
 
 TINY = ['--max-minutes', '1', '--pair-distance', '0.3', '10', '--max-eval-pairs', '2',
         '--featnet-steps', '2', '--context-steps', '5', '--skd-steps', '5',
@@ -35,6 +40,14 @@ def _simulate(out, scans: int) -> str:
 def walk(tmp_path_factory):
     """Simulate a handheld VLP-16 walk indoors, 40 scans (4.7 m), as an mcap bag."""
     return _simulate(tmp_path_factory.mktemp('sim') / 'walk', 40)
+
+
+def _write_poses(bag: str, path: Path, count: int | None = None) -> np.ndarray:
+    """Write the bag's exact simulated poses (its odometry topic) in KITTI format; return them."""
+    with open_dataset(bag, pose_topic='/ground_truth/odom') as dataset:
+        poses = dataset.poses[:count]
+    path.write_text(''.join(' '.join(f'{v:.9e}' for v in p[:3].ravel()) + '\n' for p in poses))
+    return poses
 
 
 def _adapt_fails(args: list[str]) -> str:
@@ -151,3 +164,78 @@ def test_no_disk_space_for_checkpoints(walk, tmp_path, monkeypatch):
     message = _adapt_fails([walk, '--out', str(tmp_path / 'out')])
     assert '1 MiB free' in message and 'checkpoints' in message
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_bad_poses_file(walk, tmp_path):
+    """Each refused with its problem before anything is written."""
+    out = ['--out', str(tmp_path / 'out')]
+    assert 'no such file' in _adapt_fails([walk, '--poses', str(tmp_path / 'nope.txt'), *out])
+    short = tmp_path / 'short_line.txt'
+    _write_poses(walk, short)
+    short.write_text(short.read_text() + '1 0 0 0 0 1 0 0 0 0 1\n')  # 11 numbers
+    message = _adapt_fails([walk, '--poses', str(short), *out])
+    assert str(short) in message and '12 numbers' in message
+    skewed = tmp_path / 'skewed.txt'
+    skewed.write_text('1 0 0 0 0 1 0 0 0 0 1 0\n2 0 0 0 0 1 0 0 0 0 1 0\n')
+    assert 'pose 2 (of 2) is not a rigid transform' in _adapt_fails(
+        [walk, '--poses', str(skewed), *out]
+    )
+    fewer = tmp_path / 'fewer.txt'
+    _write_poses(walk, fewer, 39)
+    message = _adapt_fails([walk, '--poses', str(fewer), *out])
+    assert f'{fewer}: 39 poses for the 40 scans of {walk}' in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['fewer.txt', 'short_line.txt',
+                                                          'skewed.txt']  # fmt: skip
+
+
+def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
+    """--poses: no KISS-ICP, the poses' source in the cache, report, results and card.
+
+    The training stages are stubbed (the shipped weights stand for the adapted ones): they read
+    only ``Odometry.poses``, whatever the source, and run for real in the end-to-end test.
+    """
+    poses_file = tmp_path / 'poses.txt'
+    truth = _write_poses(walk, poses_file)
+    out = tmp_path / 'adapted'
+    args = [walk, '--poses', str(poses_file), '--out', str(out), *TINY]
+
+    def no_kiss_icp(*args, **kwargs):
+        raise AssertionError('KISS-ICP runs although --poses was given')
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    def shipped(config, work, data, state):
+        for run, weights in (('featnet', DEFAULT_WEIGHTS), ('skd', DEFAULT_SKD_WEIGHTS)):
+            (work / run).mkdir()
+            shutil.copyfile(weights, work / run / weights.name)
+        (work / 'featnet' / 'log.jsonl').write_text('')
+        return work / 'featnet' / 'featnet.pt', 0
+
+    monkeypatch.setattr(adapt_data, 'kiss_icp_poses', no_kiss_icp)
+    monkeypatch.setattr(adapt, '_train', interrupt)
+    assert 'interrupted' in _adapt_fails(args)
+    partial = tmp_path / 'adapted.partial'
+    with np.load(partial / 'odometry.npz') as saved:
+        assert str(saved['source']) == str(poses_file)
+    message = _adapt_fails([walk, '--out', str(out), '--resume', *TINY])  # without --poses
+    assert f'started with the poses of {poses_file}, not the KISS-ICP poses' in message
+    assert partial.is_dir() and not out.exists()
+
+    monkeypatch.setattr(adapt, '_train', shipped)
+    train_main(['adapt', *args, '--resume'])
+    results = json.loads((out / 'results.json').read_text())
+    assert results['poses'] == results['config']['poses'] == str(poses_file)
+    assert results['reference'] == f'poses of {poses_file} (--poses, instead of KISS-ICP)'
+    report = (out / 'report.md').read_text()
+    assert f'Reference poses: {poses_file} (given with --poses' in report
+    assert 'no ground truth' not in report
+    card = (out / 'MODEL_CARD.md').read_text()
+    assert f'apart by the poses of {poses_file}' in card and 'not KISS-ICP odometry' in card
+    # the trajectory is the simulator's, relative to the first scan, over the kept scans
+    rows = np.loadtxt(out / 'trajectory.tum', ndmin=2)
+    assert len(rows) == results['kept_scans'] >= 30
+    relative = np.linalg.inv(truth[0]) @ truth
+    with np.load(out / 'odometry.npz') as saved:
+        assert np.allclose(saved['poses'], relative)
+        assert np.allclose(rows[:, 1:4], relative[saved['kept'], :3, 3], atol=1e-6)

@@ -12,7 +12,17 @@ from skd_ros.nn.featnet import FeatNet
 from skd_ros.sim import PairSampler, SamplerConfig
 from skd_ros.tools.train import main as train_main
 from skd_ros.train.checkpoint import load_checkpoint
-from skd_ros.train.data import DataError, PairConfig, TripletSampler, load_real_scans
+from skd_ros.train.data import (
+    HELD_OUT_SENSORS,
+    HELD_OUT_WORLDS,
+    SIM_SOURCES,
+    DataError,
+    PairConfig,
+    TripletSampler,
+    load_real_scans,
+    sim_samplers,
+    sim_validation_samplers,
+)
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, TrainError
 from skd_ros.train.losses import (
     correspondence_nce,
@@ -87,6 +97,28 @@ def test_simulated_triplets_pose_maps_anchor_keypoints_into_the_other_sweep():
         TripletSampler({}, replace(TINY, sim_fraction=0.5), 0)
 
 
+def test_training_streams_never_use_the_held_out_sensors_or_worlds():
+    for name, sources in SIM_SOURCES.items():
+        used = {(s.sensor, s.world) for s in sources}
+        assert not {sensor for sensor, _ in used} & set(HELD_OUT_SENSORS), name
+        assert not {world for _, world in used} & set(HELD_OUT_WORLDS), name
+    zoo = SIM_SOURCES['zoo']
+    assert len({s.sensor for s in zoo}) >= 5 and len({s.rig for s in zoo}) == 3
+    train_seeds = {s.config.seed for s in sim_samplers('zoo')}
+    assert not train_seeds & {s.config.seed for s in sim_validation_samplers('zoo')}
+    with pytest.raises(DataError, match='unknown simulated sources'):
+        sim_samplers('everything')
+
+
+def test_sparse_simulated_sensor_gives_full_size_triplets():
+    # a rosette sensor has fewer voxels in the crop than sample_points: drawn with replacement
+    livox = next(s for s in SIM_SOURCES['zoo'] if s.sensor == 'livox')
+    config = replace(TINY, sample_points=8192, support_points=8192, sim_fraction=1.0)
+    batch = TripletSampler({}, config, 1, [livox.sampler()]).batch(1)
+    assert batch['anchor_support'].shape == (1, 8192, 3)
+    assert batch['anchor_centers'].shape == (1, 64, 3)
+
+
 def test_config_validation():
     with pytest.raises(TrainError, match='device'):
         FeatNetTrainConfig(device='tpu')
@@ -96,6 +128,8 @@ def test_config_validation():
         PairConfig(keep_fraction=0.0)
     with pytest.raises(ValueError, match='sim_fraction'):
         PairConfig(sim_fraction=1.5)
+    with pytest.raises(TrainError, match='sim_sources'):
+        FeatNetTrainConfig(sim_sources='mars')
 
 
 def test_two_step_training_writes_a_resumable_checkpoint(tmp_path):
@@ -135,6 +169,7 @@ def test_two_step_training_writes_a_resumable_checkpoint(tmp_path):
     assert 0.0 <= rows[-1]['val_match_1m'] <= 1.0
     assert load_checkpoint(out / 'checkpoint.pt')['step'] == 2  # plain data: weights_only
     FeatNet.load(out / 'featnet.pt')
+    assert FeatNet.load(out / 'featnet_best.pt').training is False  # the validated step's weights
     train_main([*args[:6], '3', *args[7:], '--resume', str(out)])
     rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
     assert [r['step'] for r in rows] == [1, 2, 3]

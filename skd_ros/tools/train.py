@@ -15,7 +15,7 @@ from dataclasses import replace
 
 from skd_ros.train.adapt import AdaptConfig, run_adapt
 from skd_ros.train.context_loop import ContextTrainConfig, train_context
-from skd_ros.train.data import PairConfig
+from skd_ros.train.data import SIM_SOURCES, PairConfig
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
 from skd_ros.train.skd_data import SkdDataConfig, build_cache
 from skd_ros.train.skd_loop import SkdTrainConfig, ablation, train_skd
@@ -60,6 +60,15 @@ def _add_featnet(sub: argparse._SubParsersAction) -> None:
         default=p.sim_fraction,
         help='share of triplets from simulated pairs (skd_ros.sim), the rest from real scans',
     )
+    ap.add_argument(
+        '--sim-sources',
+        choices=sorted(SIM_SOURCES),
+        default=d.sim_sources,
+        help='simulated sensors/rigs/worlds to train on (skd_ros.train.data.SIM_SOURCES)',
+    )
+    ap.add_argument(
+        '--init-weights', default=d.init_weights, help='featnet.pt to fine-tune from (new run)'
+    )
     ap.set_defaults(run=_run_featnet)
 
 
@@ -88,6 +97,8 @@ def _run_featnet(args: argparse.Namespace) -> None:
         margin=args.margin,
         corr_weight=args.corr_weight,
         orient_weight=args.orient_weight,
+        init_weights=args.init_weights,
+        sim_sources=args.sim_sources,
         pair=pair,
     )
     out = train_featnet(cfg, resume=args.resume)
@@ -101,6 +112,12 @@ def _add_skd_data(ap: argparse.ArgumentParser) -> None:
     ap.add_argument('--cache', default=d.cache, help='cached pairs root')
     ap.add_argument('--num-pairs', type=int, default=d.num_pairs)
     ap.add_argument('--num-candidates', type=int, default=d.num_candidates)
+    ap.add_argument(
+        '--sim-sources',
+        choices=sorted(SIM_SOURCES),
+        default=d.sim_sources,
+        help='simulated streams of the odd pairs (skd_ros.train.data.SIM_SOURCES)',
+    )
     ap.add_argument('--seed', type=int, default=d.seed)
     ap.add_argument('--threads', type=int, default=d.threads, help='torch CPU threads')
     ap.add_argument('--max-minutes', type=float, default=None)
@@ -114,6 +131,7 @@ def _data_config(args: argparse.Namespace) -> SkdDataConfig:
         cache=args.cache,
         num_pairs=args.num_pairs,
         num_candidates=args.num_candidates,
+        sim_sources=args.sim_sources,
         seed=args.seed,
         threads=args.threads,
     )
@@ -188,12 +206,21 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
     ap = sub.add_parser(
         'adapt',
         help='tune 3DFeat-Net and SKD to your sensor from one unlabelled recording',
-        description='Estimate the poses with KISS-ICP, fine-tune the shipped 3DFeat-Net on scan '
-        'pairs 1-10 m apart, retrain SKD for it and report shipped vs adapted weights on the '
-        'held-out last 20 %% of the recording (KISS-ICP poses as the reference).',
+        description='Estimate the poses with KISS-ICP (or take them from --poses), fine-tune the '
+        'shipped 3DFeat-Net on scan pairs 1-10 m apart, retrain SKD for it and report shipped vs '
+        'adapted weights on the held-out last 20 % of the recording (those poses as the '
+        'reference).',
     )
     ap.add_argument('input', help='rosbag2 folder, .mcap, .db3, ROS 1 .bag or KITTI-style folder')
     ap.add_argument('--topic', default=None, help='PointCloud2 topic (default: the only one)')
+    ap.add_argument(
+        '--poses',
+        default=d.poses,
+        metavar='FILE',
+        help='use these poses instead of KISS-ICP (KITTI format, sensor frame, one row-major 3x4 '
+        'per scan of INPUT, e.g. the poses.txt of skd_simulate --format kitti), to see what the '
+        'odometry costs; the same pose check drops scans',
+    )
     ap.add_argument('--out', default=d.out, help='output folder (default runs/adapt/<input>)')
     ap.add_argument(
         '--max-minutes',
@@ -238,6 +265,7 @@ def _run_adapt(args: argparse.Namespace) -> None:
     cfg = AdaptConfig(
         input=args.input,
         topic=args.topic,
+        poses=args.poses,
         out=args.out,
         max_minutes=args.max_minutes,
         device=args.device,

@@ -5,8 +5,9 @@
 1. folders: everything is written into ``<out>.partial/`` beside ``<out>``, which is replaced
    only when the run completes (an existing ``<out>`` needs ``force``; an interrupted run is
    continued with ``resume``), so a partial result never looks complete;
-2. data (``skd_ros.train.adapt_data``): scans, KISS-ICP poses checked per scan, the held-out
-   tail (last 20 % by time), training and held-out pairs; the trajectory is written;
+2. data (``skd_ros.train.adapt_data``): scans, their poses (KISS-ICP, or the ``poses`` file to
+   see what the odometry costs) checked per scan, the held-out tail (last 20 % by time),
+   training and held-out pairs; the trajectory is written;
 3. training within ``max_minutes``, split by ``BUDGET`` between the stages, each resumable
    from its own checkpoint: 3DFeat-Net fine-tuned from the shipped weights on the pairs
    (``featnet_loop``), the SKD cache for it (``skd_data``'s format), SKD's context pretraining
@@ -36,12 +37,16 @@ from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.skd import file_sha256
 from skd_ros.pipeline import PipelineConfig
 from skd_ros.train.adapt_data import (
+    KISS_ICP,
     AdaptError,
     Odometry,
+    PoseFile,
     Recording,
     RecordingPairs,
     dense_enough,
     eval_pairs,
+    poses_name,
+    read_pose_file,
     read_recording,
     run_odometry,
     select_pairs,
@@ -86,7 +91,8 @@ class AdaptConfig:
     # data
     max_scans: int = 2000  # longer recordings are read every n-th scan
     min_scans: int = 30
-    min_fitness: float = 0.5  # KISS-ICP pose check (adapt_data.pose_fitness)
+    poses: str | None = None  # KITTI-format poses file (sensor frame) used instead of KISS-ICP
+    min_fitness: float = 0.5  # pose check (adapt_data.pose_fitness), whatever the poses' source
     fitness_radius_m: float = 0.5
     min_kept_fraction: float = 0.5  # below: the odometry failed on most of the recording
     holdout_fraction: float = 0.2
@@ -120,6 +126,8 @@ class AdaptConfig:
             raise AdaptError('device=cuda: CUDA is not available here')
         if self.resume and self.force:
             raise AdaptError('give --resume or --force, not both')
+        if self.poses is not None and not Path(self.poses).is_file():
+            raise AdaptError(f'--poses {self.poses}: no such file')
         if not self.max_minutes > 0 or not self.checkpoint_minutes > 0:
             raise AdaptError('max_minutes and checkpoint_minutes must be > 0')
         for name in ('threads', 'max_scans', 'min_scans', 'max_train_pairs', 'max_eval_pairs',
@@ -164,12 +172,13 @@ class _Data:
 def run_adapt(config: AdaptConfig) -> Path:
     """Adapt per ``config`` (module docstring); return the output folder."""
     config.validate()
+    pose_file = None if config.poses is None else read_pose_file(config.poses)
     fresh = not config.work_dir.exists()
     work = _prepare(config)
     state = _load_state(work, config)
     clock = time.monotonic()
     try:
-        data = _data(config, work)
+        data = _data(config, work, pose_file)
     except AdaptError:
         if fresh:  # nothing was trained: leave no folder behind
             shutil.rmtree(work)
@@ -248,16 +257,17 @@ def _finish(config: AdaptConfig, work: Path) -> Path:
 # -- data ---------------------------------------------------------------------------------------
 
 
-def _data(config: AdaptConfig, work: Path) -> _Data:
+def _data(config: AdaptConfig, work: Path, pose_file: PoseFile | None) -> _Data:
     recording = read_recording(config.input, config.topic, config.max_scans)
     count = len(recording.scans)
     if count < config.min_scans:
         raise AdaptError(f'{config.input}: {count} scans, need at least {config.min_scans}')
-    odometry = _odometry(config, work, recording)
+    odometry = _odometry(config, work, recording, pose_file)
     kept = int(odometry.kept.sum())
     if kept < config.min_kept_fraction * count or kept < config.min_scans:
+        what = 'the odometry (KISS-ICP)' if pose_file is None else poses_name(pose_file.path)
         raise AdaptError(
-            f'{config.input}: the odometry (KISS-ICP) failed on most of the recording: '
+            f'{config.input}: {what} failed on most of the recording: '
             f'{kept} of {count} scans passed the pose check (fitness >= {config.min_fitness}), '
             f'need {max(config.min_scans, int(np.ceil(config.min_kept_fraction * count)))}'
         )
@@ -283,14 +293,29 @@ def _data(config: AdaptConfig, work: Path) -> _Data:
     return _Data(recording, odometry, held_out, train, tail)
 
 
-def _odometry(config: AdaptConfig, work: Path, recording: Recording) -> Odometry:
-    """KISS-ICP poses, from ``odometry.npz`` when resuming."""
+def _odometry(
+    config: AdaptConfig, work: Path, recording: Recording, pose_file: PoseFile | None
+) -> Odometry:
+    """Return the checked poses, from ``odometry.npz`` when resuming.
+
+    The cache names its source (KISS-ICP or the poses file): resuming with other poses is
+    refused, since the stages already run trained on the cached ones.
+    """
     path = work / 'odometry.npz'
+    source = KISS_ICP if pose_file is None else pose_file.path
     if path.is_file():
         with np.load(path) as saved:
+            cached = str(saved['source']) if 'source' in saved else KISS_ICP  # older caches
+            if cached != source:
+                raise AdaptError(
+                    f'--resume: {work} was started with {poses_name(cached)}, not '
+                    f'{poses_name(source)}: resume with the same poses, or start again with '
+                    '--force'
+                )
             if len(saved['poses']) == len(recording.scans):
-                return Odometry(*(saved[name] for name in ('poses', 'fitness', 'kept', 'segment')))
-    odometry = run_odometry(recording, config.min_fitness, config.fitness_radius_m)
+                arrays = (saved[name] for name in ('poses', 'fitness', 'kept', 'segment'))
+                return Odometry(*arrays, source)
+    odometry = run_odometry(recording, config.min_fitness, config.fitness_radius_m, pose_file)
     np.savez(path, **asdict(odometry))
     return odometry
 
@@ -412,8 +437,10 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, featnet: 
         'device': config.device,
         'seed': config.seed,
         'command': config.command,
-        'reference': 'KISS-ICP odometry poses (no ground truth)',
-    }
+        'poses': odometry.source,
+        'reference': ('KISS-ICP odometry poses (no ground truth)' if odometry.source == KISS_ICP
+                      else f'poses of {odometry.source} (--poses, instead of KISS-ICP)'),
+    }  # fmt: skip
     results = {**summary, 'config': _plain(asdict(config)), 'rows': rows}
     (work / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
     (work / 'report.md').write_text(report_markdown(summary, rows))

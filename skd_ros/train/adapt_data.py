@@ -1,4 +1,4 @@
-"""What ``skd_train adapt`` learns from: one recording, its KISS-ICP poses, and pairs of scans.
+"""What ``skd_train adapt`` learns from: one recording, its poses, and pairs of scans.
 
 Stages, in the order ``skd_ros.train.adapt`` calls them:
 
@@ -6,10 +6,12 @@ Stages, in the order ``skd_ros.train.adapt`` calls them:
    ``skd_ros.datasets`` (every ``stride``-th scan when the recording is long), with their
    stamps and a sensor guess (``guess_sensor``: ring count or elevation pattern, points per scan).
 2. ``run_odometry``: KISS-ICP (``skd_ros.kiss.kiss_icp_poses``, in a child process, deskew off:
-   the scans are trained on as recorded) and a check of every pose: ``fitness`` is the fraction
-   of a scan's points (0.25 m grid) within ``fitness_radius_m`` of the previous scans placed by
-   their poses (Open3D's ``evaluate_registration``). Scans below ``min_fitness`` are dropped;
-   poses are only trusted within runs of kept scans (``segment``).
+   the scans are trained on as recorded), or the poses of a file (``read_pose_file``: KITTI
+   format, sensor frame, one per recorded scan, e.g. the simulator's ``poses.txt``, to measure
+   what the odometry costs), and the same check of every pose whichever the source: ``fitness``
+   is the fraction of a scan's points (0.25 m grid) within ``fitness_radius_m`` of the previous
+   scans placed by their poses (Open3D's ``evaluate_registration``). Scans below
+   ``min_fitness`` are dropped; poses are only trusted within runs of kept scans (``segment``).
 3. ``split`` and ``select_pairs``: the first 80 % of the recording's time trains, the last 20 %
    is held out for the report; pairs are scans of one side and one segment ``min_pair_m`` to
    ``max_pair_m`` apart whose 1 m occupancy grids overlap by ``min_overlap``; training pairs
@@ -33,6 +35,7 @@ import torch
 from tqdm import tqdm
 
 from skd_ros.datasets import DatasetError, open_dataset
+from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.evaluation import EvalPair, yaw_matrix, yawed_pair
 from skd_ros.kiss import KissError, KissIcpConfig, kiss_icp_poses
 from skd_ros.nn.ops import voxel_downsample
@@ -43,6 +46,8 @@ from skd_ros.train.skd_data import VAL_EVERY, SkdDataConfig, cache_dir, describe
 FITNESS_VOXEL_M = 0.25
 OVERLAP_CELL_M = 1.0
 PREVIOUS_SCANS = 5  # the scans a pose is checked against
+KISS_ICP = 'KISS-ICP'  # Odometry.source when the poses are estimated
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a given pose
 
 
 class AdaptError(ValueError):
@@ -58,17 +63,27 @@ class Recording:
     scans: list[np.ndarray]
     stamps_ns: np.ndarray  # int64 header stamps
     stride: int
+    count: int  # scans in the recording, of which every stride-th was read
     sensor: str
 
 
 @dataclass(frozen=True)
 class Odometry:
-    """KISS-ICP poses (scan -> first scan), per-scan fitness, kept scans and their segments."""
+    """Poses (scan -> first scan), per-scan fitness, kept scans, their segments, the source."""
 
     poses: np.ndarray
     fitness: np.ndarray
     kept: np.ndarray
     segment: np.ndarray  # run id of consecutive kept scans; -1 where dropped
+    source: str  # KISS_ICP, or the resolved path of the poses file
+
+
+@dataclass(frozen=True)
+class PoseFile:
+    """Poses given instead of KISS-ICP: (N, 4, 4), sensor i -> sensor 0, one per recorded scan."""
+
+    path: str  # resolved
+    poses: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -101,7 +116,7 @@ def read_recording(path: str, topic: str | None, max_scans: int) -> Recording:
     if not scans:
         raise AdaptError(f'{path}: no scans in the recording')
     sensor = guess_sensor(scans, rings)
-    return Recording(path, used_topic, scans, np.array(stamps, np.int64), stride, sensor)
+    return Recording(path, used_topic, scans, np.array(stamps, np.int64), stride, count, sensor)
 
 
 def guess_sensor(scans: list[np.ndarray], rings: list[int]) -> str:
@@ -126,15 +141,40 @@ def _elevation_rows(scan: np.ndarray) -> int:
     return int((np.diff(occupied) == 1).sum())
 
 
-def run_odometry(recording: Recording, min_fitness: float, fitness_radius_m: float) -> Odometry:
-    """KISS-ICP over the recording, each pose checked (module docstring)."""
-    ranges = np.concatenate([np.linalg.norm(s[::50], axis=1) for s in recording.scans])
-    max_range = float(np.clip(np.percentile(ranges, 99), 10.0, 100.0))
+def read_pose_file(path: str) -> PoseFile:
+    """Read a KITTI-format poses file (``read_kitti_poses``); every 3x3 part must be a rotation.
+
+    Read before the recording, so that a malformed file fails at once.
+    """
     try:
-        run = kiss_icp_poses(recording.scans, None, KissIcpConfig(max_range=max_range))
-    except KissError as exc:
-        raise AdaptError(f'odometry failed on {recording.source}: {exc}') from None
-    poses = run.poses
+        poses = read_kitti_poses(path)
+    except DatasetError as exc:
+        raise AdaptError(
+            f'--poses {exc}; expected a KITTI poses file: one line of 12 numbers (a row-major '
+            '3x4 matrix, sensor frame) per scan'
+        ) from None
+    rotations = poses[:, :3, :3]
+    error = np.abs(rotations.transpose(0, 2, 1) @ rotations - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero(~(error <= ROTATION_TOLERANCE))  # NaN too
+    if len(bad):
+        raise AdaptError(
+            f'--poses {path}: pose {bad[0] + 1} (of {len(poses)}) is not a rigid transform: its '
+            f'3x3 part is not a rotation (|R^T R - I| = {error[bad[0]]:.3g})'
+        )
+    return PoseFile(str(Path(path).resolve()), poses)
+
+
+def run_odometry(
+    recording: Recording,
+    min_fitness: float,
+    fitness_radius_m: float,
+    pose_file: PoseFile | None = None,
+) -> Odometry:
+    """KISS-ICP over the recording, or ``pose_file``'s poses, each pose checked (module doc)."""
+    if pose_file is None:
+        poses, source = _kiss_icp(recording), KISS_ICP
+    else:
+        poses, source = _given_poses(recording, pose_file), pose_file.path
     fitness = pose_fitness(recording.scans, poses, fitness_radius_m)
     kept = (fitness >= min_fitness) & np.isfinite(poses).all(axis=(1, 2))
     segment = np.full(len(kept), -1)
@@ -143,7 +183,34 @@ def run_odometry(recording: Recording, min_fitness: float, fitness_radius_m: flo
         if kept[n]:
             run_id += n > 0 and not kept[n - 1]
             segment[n] = run_id
-    return Odometry(poses, fitness, kept, segment)
+    return Odometry(poses, fitness, kept, segment, source)
+
+
+def poses_name(source: str) -> str:
+    """Name ``Odometry.source`` in a sentence: 'the KISS-ICP poses' or 'the poses of FILE'."""
+    return 'the KISS-ICP poses' if source == KISS_ICP else f'the poses of {source}'
+
+
+def _kiss_icp(recording: Recording) -> np.ndarray:
+    """KISS-ICP's poses of the scans, its range cap the 99th range percentile (10-100 m)."""
+    ranges = np.concatenate([np.linalg.norm(s[::50], axis=1) for s in recording.scans])
+    max_range = float(np.clip(np.percentile(ranges, 99), 10.0, 100.0))
+    try:
+        run = kiss_icp_poses(recording.scans, None, KissIcpConfig(max_range=max_range))
+    except KissError as exc:
+        raise AdaptError(f'odometry failed on {recording.source}: {exc}') from None
+    return run.poses
+
+
+def _given_poses(recording: Recording, pose_file: PoseFile) -> np.ndarray:
+    """Pick the file's poses of the scans read (every stride-th), as scan -> first scan read."""
+    if len(pose_file.poses) != recording.count:
+        raise AdaptError(
+            f'--poses {pose_file.path}: {len(pose_file.poses)} poses for the {recording.count} '
+            f'scans of {recording.source}; expected one per scan, in order'
+        )
+    poses = pose_file.poses[:: recording.stride]
+    return np.linalg.inv(poses[0]) @ poses
 
 
 def pose_fitness(scans: list[np.ndarray], poses: np.ndarray, radius_m: float) -> np.ndarray:

@@ -1,13 +1,13 @@
 """What ``skd_train adapt`` writes beside the weights: trajectory, report and model card.
 
-- ``write_trajectory``: the KISS-ICP poses of the kept scans in TUM format
-  (``stamp tx ty tz qx qy qz qw``, scan -> first scan) and a top-down plot of all scans
-  (training part, held-out tail, dropped scans).
+- ``write_trajectory``: the poses of the kept scans (KISS-ICP's, or the ``--poses`` file's) in
+  TUM format (``stamp tx ty tz qx qy qz qw``, scan -> first scan) and a top-down plot of all
+  scans (training part, held-out tail, dropped scans).
 - ``evaluate_weights``: the held-out pairs through ``skd_ros.evaluation.evaluate_pairs`` once
   with the shipped weights and once with the adapted ones (detectors ``skd`` and ``featnet``),
   plus ISS keypoints with oriented FPFH + RANSAC as the classical row. The reference poses are
-  the odometry's, not ground truth.
-- ``report_markdown``, ``model_card``: the two Markdown files.
+  the run's (KISS-ICP odometry, not ground truth, unless a poses file was given).
+- ``report_markdown``, ``model_card``: the two Markdown files; both name the poses' source.
 """
 
 from __future__ import annotations
@@ -26,12 +26,10 @@ from skd_ros.evaluation import EvalPair, EvaluationConfig, evaluate_pairs  # noq
 from skd_ros.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M  # noqa: E402
 from skd_ros.pipeline import PipelineConfig  # noqa: E402
 from skd_ros.registration import RansacConfig  # noqa: E402
-from skd_ros.train.adapt_data import Odometry, Recording  # noqa: E402
+from skd_ros.train.adapt_data import KISS_ICP, Odometry, Recording, poses_name  # noqa: E402
 
 LEARNED = ('skd', 'featnet')
 CLASSICAL = 'iss+fpfh'
-REFERENCE_NOTE = ('Reference poses: the KISS-ICP odometry of the recording (no ground truth); '
-                  'errors below are relative to it, not to the truth.')  # fmt: skip
 
 
 def write_trajectory(recording: Recording, odometry: Odometry, held_out: np.ndarray,
@@ -56,7 +54,8 @@ def write_trajectory(recording: Recording, odometry: Odometry, held_out: np.ndar
     if dropped.any():
         ax.plot(xyz[dropped, 0], xyz[dropped, 1], 'rx', label=f'dropped ({dropped.sum()})')
     ax.plot(0, 0, 'k^', label='start')
-    ax.set(title=f'KISS-ICP: {Path(recording.source).name}', xlabel='x (m)', ylabel='y (m)')
+    source = KISS_ICP if odometry.source == KISS_ICP else f'--poses {Path(odometry.source).name}'
+    ax.set(title=f'{source}: {Path(recording.source).name}', xlabel='x (m)', ylabel='y (m)')
     ax.set_aspect('equal', adjustable='datalim')
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
@@ -118,7 +117,7 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         f'{held["scans"]} scans, {held["pairs"]} pairs {summary["pair_distance_m"][0]:g}-'
         f'{summary["pair_distance_m"][1]:g} m apart (source yawed at random, seed '
         f'{summary["seed"]}); never trained on.',
-        REFERENCE_NOTE,
+        reference_note(summary['poses']),
         f'K = {summary["num_keypoints"]} keypoints, {summary["num_candidates"]} candidates, '
         f'RANSAC per the protocol (1 m inliers); success: RTE <= {SUCCESS_RTE_M:g} m and RRE <= '
         f'{SUCCESS_RRE_DEG:g} deg; RTE and RRE are means over successes.',
@@ -141,12 +140,12 @@ def model_card(summary: dict) -> str:
         + (f', topic `{summary["topic"]}`' if summary['topic'] else ' (a folder of scans)'),
         f'- Sensor (guess): {summary["sensor"]}',
         f'- Scans: {summary["scans"]} read (stride {summary["stride"]}), '
-        f'{summary["kept_scans"]} kept by the odometry check (fitness >= '
+        f'{summary["kept_scans"]} kept by the pose check (fitness >= '
         f'{summary["min_fitness"]:g}), {summary["held_out"]["scans"]} held out (last '
         f'{summary["held_out"]["fraction"]:.0%} by time)',
         f'- Pairs: {summary["train_pairs"]} training pairs '
-        f'{summary["pair_distance_m"][0]:g}-{summary["pair_distance_m"][1]:g} m apart by the '
-        f'KISS-ICP poses ({summary["skd_pairs"]} cached for SKD), '
+        f'{summary["pair_distance_m"][0]:g}-{summary["pair_distance_m"][1]:g} m apart by '
+        f'{poses_name(summary["poses"])} ({summary["skd_pairs"]} cached for SKD), '
         f'{summary["held_out"]["pairs"]} held-out pairs for the report',
         f'- Training: 3DFeat-Net fine-tuned from the shipped weights for '
         f'{summary["featnet_steps"]} steps, then SKD (context + Phi) retrained for it; '
@@ -159,9 +158,21 @@ def model_card(summary: dict) -> str:
         'Use: `skd_detector --ros-args -p featnet_weights:=DIR/featnet.pt '
         '-p skd_weights:=DIR/skd.pt`, or `skd_replay ... --weights DIR/featnet.pt '
         '--skd-weights DIR/skd.pt`. Before/after numbers: `report.md`. The poses used for '
-        'training and for the report are KISS-ICP odometry (`trajectory.tum`), not ground truth.',
+        'training and for the report (`trajectory.tum`) are '
+        + ('KISS-ICP odometry, not ground truth.' if summary['poses'] == KISS_ICP else
+           f'those of `{summary["poses"]}` (`--poses`), not KISS-ICP odometry.'),
         '',
     ])  # fmt: skip
+
+
+def reference_note(source: str) -> str:
+    """Write the report's line on the reference poses of ``Odometry.source``."""
+    if source == KISS_ICP:
+        return ('Reference poses: the KISS-ICP odometry of the recording (no ground truth); '
+                'errors below are relative to it, not to the truth.')  # fmt: skip
+    return (f'Reference poses: {source} (given with --poses, instead of KISS-ICP odometry; the '
+            'training pairs were chosen and aligned by them too); errors below are relative to '
+            'them, ground truth only as far as they are.')  # fmt: skip
 
 
 def _stages(minutes: dict[str, float]) -> str:

@@ -19,7 +19,7 @@ points by farthest-point sampling of a ``sample_points`` subset, METHOD.md's 409
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,17 +28,67 @@ import torch
 from skd_ros.nn.ops import farthest_point_sampling, voxel_downsample
 from skd_ros.sim import PairSampler, SamplerConfig
 
-# Training worlds: (style, sensor, sampler seed). Held-out descriptor validation
-# (train/descriptor_eval.py) uses sampler seeds >= 1000, so its worlds are never trained on.
-SIM_SOURCES = (('urban', 'hdl64', 0), ('suburban', 'os1-128', 1), ('sparse', 'hdl32', 2))
+
+@dataclass(frozen=True)
+class SimSource:
+    """One stream of simulated training pairs: world style, sensor, rig, sampler seed.
+
+    negative_min_m: the negative's minimum distance (the indoor and construction worlds are
+    50-110 m across, so there it must be at most ~30 m).
+    """
+
+    world: str
+    sensor: str
+    rig: str
+    seed: int
+    negative_min_m: float = 50.0
+
+    def sampler(self, negatives: bool = True) -> PairSampler:
+        """Return the endless pair stream of this source (``negatives``: with far scans)."""
+        return PairSampler(
+            SamplerConfig(
+                seed=self.seed,
+                sensor=self.sensor,
+                world=self.world,
+                rig=self.rig,
+                negative_min_m=self.negative_min_m if negatives else None,
+            )
+        )
 
 
-def sim_samplers() -> list[PairSampler]:
-    """Return the simulated-pair streams that training draws from (one per world style)."""
-    return [
-        PairSampler(SamplerConfig(seed=seed, sensor=sensor, world=style))
-        for style, sensor, seed in SIM_SOURCES
-    ]
+# Training streams by name. Held-out descriptor validation (train/descriptor_eval.py) uses
+# sampler seeds >= 1000, so its worlds are never trained on. 'streets': the vehicle LiDARs the
+# first weights trained on; 'zoo': those plus other sensors, rigs and scenes, never one of
+# HELD_OUT_SENSORS or HELD_OUT_WORLDS.
+SIM_SOURCES: dict[str, tuple[SimSource, ...]] = {
+    'streets': (
+        SimSource('urban', 'hdl64', 'car', 0),
+        SimSource('suburban', 'os1-128', 'car', 1),
+        SimSource('sparse', 'hdl32', 'car', 2),
+    ),
+}
+SIM_SOURCES['zoo'] = SIM_SOURCES['streets'] + (
+    SimSource('forest', 'os1-64', 'legged', 3, negative_min_m=30.0),
+    SimSource('construction', 'xt32', 'handheld', 4, negative_min_m=25.0),
+    SimSource('suburban', 'livox', 'car', 5),
+    SimSource('urban', 'os1-64', 'handheld', 6),
+    SimSource('sparse', 'xt32', 'legged', 7),
+)
+# Never trained on (the held-out-sensor evaluation's sensors and world; a test checks it).
+HELD_OUT_SENSORS = ('vlp16', 'os0-128')
+HELD_OUT_WORLDS = ('indoor',)
+
+
+def sim_samplers(sources: str = 'streets') -> list[PairSampler]:
+    """Return the simulated-pair streams that training draws from (``SIM_SOURCES[sources]``)."""
+    if sources not in SIM_SOURCES:
+        raise DataError(f'unknown simulated sources {sources!r}: one of {sorted(SIM_SOURCES)}')
+    return [source.sampler() for source in SIM_SOURCES[sources]]
+
+
+def sim_validation_samplers(sources: str = 'streets') -> list[PairSampler]:
+    """Return the same streams in other worlds (sampler seed + 1000): validation only."""
+    return [replace(s, seed=s.seed + 1000).sampler() for s in SIM_SOURCES[sources]]
 
 
 class DataError(ValueError):
@@ -162,8 +212,8 @@ class TripletSampler:
         fewer than ``num_clusters`` are allowed).
         """
         c = self.config
-        if len(cloud) < c.sample_points:
-            raise DataError(f'cloud has {len(cloud)} points after cropping, < {c.sample_points}')
+        if len(cloud) < c.num_clusters:  # sparser than sample_points: drawn with replacement
+            raise DataError(f'cloud has {len(cloud)} points after cropping, < {c.num_clusters}')
         pick = self.rng.choice(len(cloud), c.support_points, replace=len(cloud) < c.support_points)
         support = cloud[pick]
         pool = cloud

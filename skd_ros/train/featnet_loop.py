@@ -7,6 +7,7 @@ The positive cloud's keypoints are the anchor keypoints warped by the known pose
 ``corr_weight`` > 0 a symmetric InfoNCE term over those exact correspondences is added, with
 ``orient_weight`` > 0 (stage 2) a term that asks the regressed orientation to turn with the yaw.
 Rank 0 writes ``<out>/checkpoint.pt`` (resumable), ``<out>/featnet.pt`` (weights only),
+``<out>/featnet_best.pt`` (the best validation sum, real + simulated, since this process started),
 ``<out>/log.jsonl`` (one line per step, plus validation lines) and ``<out>/config.json``.
 """
 
@@ -27,7 +28,14 @@ from tqdm import tqdm
 
 from skd_ros.nn.featnet import FeatNet, FeatNetConfig
 from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
-from skd_ros.train.data import PairConfig, TripletSampler, load_real_scans, sim_samplers
+from skd_ros.train.data import (
+    SIM_SOURCES,
+    PairConfig,
+    TripletSampler,
+    load_real_scans,
+    sim_samplers,
+    sim_validation_samplers,
+)
 from skd_ros.train.losses import (
     correspondence_nce,
     orientation_equivariance,
@@ -64,6 +72,7 @@ class FeatNetTrainConfig:
     orient_weight: float = 0.0
     temperature: float = 0.1
     init_weights: str = ''  # '' -> random init; else a FeatNet.save file to fine-tune from
+    sim_sources: str = 'streets'  # key of skd_ros.train.data.SIM_SOURCES
     pair: PairConfig = field(default_factory=PairConfig)
     model: FeatNetConfig = field(default_factory=FeatNetConfig)
 
@@ -79,6 +88,10 @@ class FeatNetTrainConfig:
             raise TrainError('stage1_steps, corr_weight and orient_weight must be >= 0')
         if self.temperature <= 0:
             raise TrainError(f'temperature must be > 0, got {self.temperature}')
+        if self.sim_sources not in SIM_SOURCES:
+            raise TrainError(
+                f'sim_sources must be one of {sorted(SIM_SOURCES)}: {self.sim_sources!r}'
+            )
 
 
 class TripletObjective(nn.Module):
@@ -228,7 +241,7 @@ def train_featnet(
     step = 0
     if sampler is None:
         scans = load_real_scans(Path(cfg.data_root), exclude=cfg.holdout)
-        sims = sim_samplers() if cfg.pair.sim_fraction > 0 else None
+        sims = sim_samplers(cfg.sim_sources) if cfg.pair.sim_fraction > 0 else None
         sampler = TripletSampler(scans, cfg.pair, seed=cfg.seed * 1000 + rank, sims=sims)
     if ckpt is not None:
         net.load_state_dict(ckpt['model'])
@@ -249,6 +262,11 @@ def train_featnet(
         val_pair = replace(cfg.pair, random_yaw=True, sim_fraction=0.0)  # real held-out scans
         val = TripletSampler(held, val_pair, seed=12345)
         val = val.batch(cfg.val_triplets)
+    sim_val = None
+    if rank == 0 and cfg.pair.sim_fraction > 0:
+        sim_pair = replace(cfg.pair, random_yaw=True, sim_fraction=1.0)
+        sims_val = sim_validation_samplers(cfg.sim_sources)
+        sim_val = TripletSampler({}, sim_pair, seed=54321, sims=sims_val).batch(cfg.val_triplets)
 
     objective = TripletObjective(net, cfg)
     model = objective
@@ -256,6 +274,7 @@ def train_featnet(
         model = nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
     log = (out / 'log.jsonl').open('a') if rank == 0 else None
     start = last_ckpt = time.monotonic()
+    best_val = float('-inf')  # this process's best validation sum -> featnet_best.pt
     bar = tqdm(total=cfg.max_steps, initial=step, disable=rank != 0, desc='featnet')
     while step < cfg.max_steps:
         if step == cfg.stage1_steps and not stage2:
@@ -284,6 +303,14 @@ def train_featnet(
             bar.set_postfix(loss=row['loss'], stage=row['stage'])
             if step % cfg.val_every == 0 or stop.item() or step == cfg.max_steps:
                 row['val_match_1m'] = round(match_accuracy(net, val, device, stage2), 4)
+                if sim_val is not None:
+                    row['val_sim_match_1m'] = round(
+                        match_accuracy(net, sim_val, device, stage2), 4
+                    )
+                score = row['val_match_1m'] + row.get('val_sim_match_1m', 0.0)
+                if score > best_val:
+                    best_val = score
+                    net.save(out / 'featnet_best.pt', step=step, seed=cfg.seed, stage=row['stage'])
             log.write(json.dumps(row) + '\n')
             log.flush()
             due = time.monotonic() - last_ckpt > 60 * cfg.checkpoint_minutes

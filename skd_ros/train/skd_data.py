@@ -1,10 +1,11 @@
 """Cached training pairs for SKD: per-candidate saliency, descriptors and positions, with poses.
 
 SKD is trained for a fixed 3DFeat-Net, so everything that depends only on it is computed once
-per cloud and cached under ``<cache>/<featnet sha256[:12]>/pair_NNNNN.pt`` (resumable: existing
-files are kept). Pair ``i`` is self-supervised real (even ``i``: a ``real_scans/`` scan against a
-rigidly moved (random yaw, <= 3 m shift, small roll/pitch), 80 %-resampled, jittered copy) or
-simulated (odd ``i``: ``skd_ros.sim.PairSampler``, source rotated by a random yaw). Both clouds
+per cloud and cached under ``<cache>/<featnet sha256[:12]>_c<num_candidates>_<sim_sources>/
+pair_NNNNN.pt`` (resumable: existing files are kept). Pair ``i`` is self-supervised real (even
+``i``: a ``real_scans/`` scan against a rigidly moved (random yaw, <= 3 m shift, small
+roll/pitch), 80 %-resampled, jittered copy) or simulated (odd ``i``: the
+``SIM_SOURCES[sim_sources]`` streams in turn, source rotated by a random yaw). Both clouds
 go through ``Pipeline.preprocess`` (0.2 m voxel grid) and ``num_candidates`` candidates are drawn
 as the detectors draw them. Pairs with ``i % VAL_EVERY >= VAL_EVERY - 2`` (one real, one
 simulated in each block) are validation pairs.
@@ -13,7 +14,7 @@ kitti00 is never read here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ from skd_ros.nn.featnet import FeatNet
 from skd_ros.nn.saliency import LAYERS, compute_saliency
 from skd_ros.nn.skd import file_sha256
 from skd_ros.pipeline import Pipeline, PipelineConfig
-from skd_ros.train.data import load_real_scans
+from skd_ros.train.data import SIM_SOURCES, load_real_scans
 
 VAL_EVERY = 10
 
@@ -38,23 +39,27 @@ class SkdDataConfig:
     real_root: str = '../shared/data/real_scans'
     cache: str = 'build/skd_cache'
     num_pairs: int = 48
-    num_candidates: int = 4096
+    num_candidates: int = 2048  # what the skd detector scores per scan (PipelineConfig)
     mode: str = 'center'
     max_shift_m: float = 3.0
     keep_fraction: float = 0.8
     jitter_sigma: float = 0.01
     tilt_sigma_rad: float = 0.02
+    sim_sources: str = 'streets'  # key of skd_ros.train.data.SIM_SOURCES
     seed: int = 0
     threads: int = 2
 
     def __post_init__(self) -> None:
         if self.num_pairs < 2 or self.num_candidates < 64:
             raise ValueError(f'SkdDataConfig: need num_pairs >= 2, num_candidates >= 64: {self}')
+        if self.sim_sources not in SIM_SOURCES:
+            raise ValueError(f'SkdDataConfig.sim_sources must be one of {sorted(SIM_SOURCES)}')
 
 
 def cache_dir(config: SkdDataConfig) -> Path:
-    """Cache folder of the config's 3DFeat-Net (its SHA-256 prefix)."""
-    return Path(config.cache) / file_sha256(config.featnet_weights)[:12]
+    """Cache folder: the 3DFeat-Net's SHA-256 prefix, the candidates, the simulated streams."""
+    name = f'{file_sha256(config.featnet_weights)[:12]}_c{config.num_candidates}'
+    return Path(config.cache) / f'{name}_{config.sim_sources}'
 
 
 def _rotation(yaw: float, roll: float, pitch: float) -> np.ndarray:
@@ -111,8 +116,6 @@ def build_cache(
     config: SkdDataConfig, worker: int = 0, workers: int = 1, progress: bool = True
 ) -> Path:
     """Compute the missing pairs ``i % workers == worker`` of the cache; return its folder."""
-    from skd_ros.sim import PairSampler, SamplerConfig  # heavy; only when building
-
     torch.set_num_threads(config.threads)
     out = cache_dir(config)
     out.mkdir(parents=True, exist_ok=True)
@@ -121,7 +124,8 @@ def build_cache(
     model = pipeline.model
     scans = load_real_scans(Path(config.real_root))
     names = sorted(scans)
-    sampler = PairSampler(SamplerConfig(seed=config.seed, negative_min_m=None))
+    sources = [replace(s, seed=s.seed + config.seed) for s in SIM_SOURCES[config.sim_sources]]
+    samplers = [s.sampler(negatives=False) for s in sources]
     todo = [i for i in range(worker, config.num_pairs, workers)]
     for i in tqdm(todo, disable=not progress, desc='skd cache', unit='pair'):
         if (out / f'pair_{i:05d}.pt').is_file():
@@ -132,8 +136,14 @@ def build_cache(
             target, (source, transform) = scans[name], _moved_copy(scans[name], config, rng)
             origin = f'real:{name}'
         else:
-            target, source, transform = _sim_pair(sampler, i // 2, rng)
-            origin = f'sim:{i // 2}'
+            k = i // 2
+            source_of = sources[k % len(sources)]
+            target, source, transform = _sim_pair(
+                samplers[k % len(sources)], k // len(sources), rng
+            )
+            origin = (
+                f'sim:{source_of.world}/{source_of.sensor}/{source_of.rig}:{k // len(sources)}'
+            )
         blob = {
             'target': describe_cloud(pipeline, model, target, config, 2 * i),
             'source': describe_cloud(pipeline, model, source, config, 2 * i + 1),

@@ -23,7 +23,7 @@ import torch.nn.functional as F  # noqa: N812
 from tqdm import tqdm
 
 from skd_ros.nn.saliency import LAYERS
-from skd_ros.nn.skd import SkdConfig, SkdNet
+from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
 from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
 from skd_ros.train.context_loop import random_yaw
@@ -137,8 +137,10 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     train, val = load_cache(cache_dir(cfg.data))
     pretrained = torch.load(cfg.context, weights_only=True)
     sha = pretrained['featnet_sha256']
-    if sha != cache_dir(cfg.data).name[:12] and not sha.startswith(cache_dir(cfg.data).name):
-        raise ValueError(f'{cfg.context}: pretrained for featnet {sha[:12]}, cache is for another')
+    if sha != file_sha256(cfg.data.featnet_weights):
+        raise ValueError(
+            f'{cfg.context}: pretrained for featnet {sha[:12]}, not {cfg.data.featnet_weights}'
+        )
     sweep = choose_layer(val, cfg.val_k)
     layer = cfg.layer or max(sweep, key=sweep.get)
     context_cfg = pretrained['context_config']
