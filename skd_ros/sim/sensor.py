@@ -59,6 +59,7 @@ class SensorModel:
     intensity_noise: std of additive intensity noise (see `lidar` for the intensity model).
     full_range_albedo: surfaces this bright are seen out to max_range_m; darker ones only to
     max_range_m * sqrt(albedo / full_range_albedo) (returned power falls as 1 / range^2).
+    The defaults are the values every preset shares unless it says otherwise.
     """
 
     name: str
@@ -66,13 +67,13 @@ class SensorModel:
     n_azimuth: int
     max_range_m: float
     min_range_m: float
-    rate_hz: float
-    mount_height_m: float
     range_noise_m: float
-    angle_noise_deg: float
-    dropout: float
-    intensity_noise: float
-    full_range_albedo: float
+    rate_hz: float = 10.0
+    mount_height_m: float = 1.73
+    angle_noise_deg: float = 0.01
+    dropout: float = 0.02
+    intensity_noise: float = 0.03
+    full_range_albedo: float = 0.8
     rosette: Rosette | None = None
 
     def __post_init__(self) -> None:
@@ -150,13 +151,7 @@ _HDL64 = SensorModel(
     n_azimuth=2083,
     max_range_m=120.0,
     min_range_m=2.5,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.02,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Ouster OS1-128: 128 beams uniformly over +-22.5 deg, 2048 columns at 10 Hz.
@@ -166,13 +161,7 @@ _OS1_128 = SensorModel(
     n_azimuth=2048,
     max_range_m=120.0,
     min_range_m=0.8,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.03,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Velodyne HDL-32E: 32 beams from +10.67 to -30.67 deg (1.33 deg apart), 0.16 deg at 10 Hz.
@@ -182,13 +171,7 @@ _HDL32 = SensorModel(
     n_azimuth=2250,
     max_range_m=100.0,
     min_range_m=1.0,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.02,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Velodyne VLP-16: 16 beams from -15 to +15 deg (2 deg apart), 0.2 deg azimuth step at 10 Hz,
@@ -199,13 +182,7 @@ _VLP16 = SensorModel(
     n_azimuth=1800,
     max_range_m=100.0,
     min_range_m=0.5,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.03,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Ouster OS0-128 (Rev 6 class): 128 beams uniformly over +-45 deg (90 deg field), the default
@@ -216,13 +193,7 @@ _OS0_128 = SensorModel(
     n_azimuth=1024,
     max_range_m=50.0,
     min_range_m=0.3,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.03,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Ouster OS1-64 (Rev 6 class): 64 beams uniformly over +-22.5 deg, 1024 x 10 Hz, 120 m at 80 %.
@@ -232,13 +203,7 @@ _OS1_64 = SensorModel(
     n_azimuth=1024,
     max_range_m=120.0,
     min_range_m=0.8,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.03,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Hesai PandarXT-32 (the real handheld sequence's sensor): 32 beams from -16 to +15 deg (1 deg
@@ -249,13 +214,7 @@ _XT32 = SensorModel(
     n_azimuth=2000,
     max_range_m=120.0,
     min_range_m=0.05,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.01,
-    angle_noise_deg=0.01,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
 )
 
 # Livox Avia, non-repetitive mode: 70.4 x 77.2 deg field, 240 000 points/s (6 lasers x 4000
@@ -268,13 +227,8 @@ _LIVOX = SensorModel(
     n_azimuth=4000,
     max_range_m=450.0,
     min_range_m=1.0,
-    rate_hz=10.0,
-    mount_height_m=1.73,
     range_noise_m=0.02,
     angle_noise_deg=0.05,
-    dropout=0.02,
-    intensity_noise=0.03,
-    full_range_albedo=0.8,
     rosette=Rosette(field_deg=(70.4, 77.2), frequencies_hz=(131.7, 84.3 * np.sqrt(2)), lasers=6),
 )
 
