@@ -5,6 +5,7 @@ Real libraries on real (simulated) scans, no mocks; the data sets are tiny so th
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import os
 
@@ -108,9 +109,15 @@ def test_kiss_icp_input_that_would_abort_it_is_refused_with_a_reason():
         check_kiss_icp_input([WORLD, bad], None, KissIcpConfig())
 
 
+def _abort_quietly() -> None:
+    """Abort as a crashing C++ library would, without pytest's faulthandler trace in the log."""
+    faulthandler.disable()
+    os.abort()
+
+
 def test_a_dependency_abort_in_the_isolated_child_is_an_error_here():
     with pytest.raises(KissError, match='KISS-ICP died .*SIGABRT'):
-        run_isolated(os.abort, what='KISS-ICP')
+        run_isolated(_abort_quietly, what='KISS-ICP')
     assert run_isolated(lambda x: {'y': np.array(x) * 2}, 3, what='doubling')['y'] == 6
 
 
