@@ -117,6 +117,10 @@ def test_sparse_simulated_sensor_gives_full_size_triplets():
     batch = TripletSampler({}, config, 1, [livox.sampler()]).batch(1)
     assert batch['anchor_support'].shape == (1, 8192, 3)
     assert batch['anchor_centers'].shape == (1, 64, 3)
+    # a cloud below num_clusters is drawn again; a stream that never gives one is an error
+    never = replace(config, num_clusters=200_000, sample_points=200_000, support_points=200_000)
+    with pytest.raises(DataError, match='too sparse'):
+        TripletSampler({}, never, 1, [livox.sampler()]).sample()
 
 
 def test_config_validation():

@@ -74,6 +74,8 @@ SIM_SOURCES['zoo'] = SIM_SOURCES['streets'] + (
     SimSource('urban', 'os1-64', 'handheld', 6),
     SimSource('sparse', 'xt32', 'legged', 7),
 )
+SIM_TRIES = 20  # simulated triplets drawn before a too-sparse stream is an error
+
 # Never trained on (the held-out-sensor evaluation's sensors and world; a test checks it).
 HELD_OUT_SENSORS = ('vlp16', 'os0-128')
 HELD_OUT_WORLDS = ('indoor',)
@@ -232,7 +234,12 @@ class TripletSampler:
     def sample(self) -> dict[str, np.ndarray]:
         """One triplet: support/centres of anchor, positive, negative, and T_positive_anchor."""
         if self.sims and self.rng.random() < self.config.sim_fraction:
-            return self._sim_sample()
+            for _ in range(SIM_TRIES):  # a sweep of a wall at arm's length can be too sparse
+                try:
+                    return self._sim_sample()
+                except DataError:
+                    continue
+            raise DataError(f'{SIM_TRIES} simulated triplets in a row too sparse to sample')
         c = self.config
         a, n = self.rng.choice(len(self.names), 2, replace=False)
         scan = self.scans[self.names[a]]

@@ -184,6 +184,8 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         'layer_sweep_val_ms': sweep,
         'train_pairs': len(train),
         'val_pairs': len(val),
+        'num_candidates': cfg.data.num_candidates,
+        'sim_sources': cfg.data.sim_sources,
         'positive_fraction': positive / max(1, total),
     }
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
