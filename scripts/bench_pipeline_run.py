@@ -33,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--runs', type=int, default=20)
     p.add_argument('--scan', type=Path, default=SCAN)
     p.add_argument('--num-candidates', type=int, default=None)
+    p.add_argument('--featnet-weights', default=None, help='default: shipped')
+    p.add_argument('--skd-weights', default=None, help='default: shipped')
     args = p.parse_args(argv)
     if not args.scan.is_file():
         print(f'bench_pipeline_run: {args.scan}: no such scan', file=sys.stderr)
@@ -41,8 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     fields = {'detector': args.detector}
     if args.precision != '-':
         fields['precision'] = args.precision
-    if args.num_candidates is not None:
-        fields['num_candidates'] = args.num_candidates
+    for name in ('num_candidates', 'featnet_weights', 'skd_weights'):
+        if getattr(args, name) is not None:
+            fields[name] = getattr(args, name)
     pipeline = Pipeline(PipelineConfig(**fields))
     pipeline.run(points)  # warm-up
     load = os.getloadavg()[0]

@@ -39,7 +39,7 @@ class SkdDataConfig:
     real_root: str = '../shared/data/real_scans'
     cache: str = 'build/skd_cache'
     num_pairs: int = 48
-    num_candidates: int = 2048  # what the skd detector scores per scan (PipelineConfig)
+    num_candidates: int = 4096  # what the skd detector scores per scan (PipelineConfig)
     mode: str = 'center'
     max_shift_m: float = 3.0
     keep_fraction: float = 0.8
