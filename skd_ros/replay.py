@@ -254,7 +254,7 @@ def link_latest(run: Path) -> None:
 
 def save_config(config: ReplayConfig, run: Path) -> None:
     """Write ``config.yaml``: everything needed to rebuild the config for ``--resume``."""
-    (run / CONFIG_FILE).write_text(yaml.safe_dump(_plain(asdict(config)), sort_keys=False))
+    (run / CONFIG_FILE).write_text(yaml.safe_dump(plain(asdict(config)), sort_keys=False))
 
 
 def load_config(run: Path) -> ReplayConfig:
@@ -319,11 +319,12 @@ def machine() -> dict:
     }
 
 
-def _plain(value: object) -> object:
+def plain(value: object) -> object:
+    """Return an ``asdict`` config with its tuples as lists: plain data for YAML and JSON."""
     if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
+        return {k: plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     return value
 
 
@@ -340,6 +341,7 @@ __all__ = [
     'new_run_dir',
     'pairs_from_poses',
     'parse_pair_mode',
+    'plain',
     'save_config',
     'write_keypoint_bag',
 ]

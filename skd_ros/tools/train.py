@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
-from dataclasses import replace
 
 from skd_ros.train.adapt import AdaptConfig, run_adapt
 from skd_ros.train.context_loop import ContextTrainConfig, train_context
@@ -19,6 +18,23 @@ from skd_ros.train.data import SIM_SOURCES, PairConfig
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
 from skd_ros.train.skd_data import SkdDataConfig, build_cache
 from skd_ros.train.skd_loop import SkdTrainConfig, ablation, train_skd
+
+
+def _add_pair_args(ap: argparse.ArgumentParser, defaults: PairConfig) -> None:
+    """Add the triplet cloud sizes (``PairConfig``) that ``featnet`` and ``adapt`` share."""
+    ap.add_argument('--support-points', type=int, default=defaults.support_points)
+    ap.add_argument('--sample-points', type=int, default=defaults.sample_points)
+    ap.add_argument('--num-clusters', type=int, default=defaults.num_clusters)
+
+
+def _pair_config(args: argparse.Namespace, sim_fraction: float) -> PairConfig:
+    """Return the ``PairConfig`` of the ``_add_pair_args`` options."""
+    return PairConfig(
+        support_points=args.support_points,
+        sample_points=args.sample_points,
+        num_clusters=args.num_clusters,
+        sim_fraction=sim_fraction,
+    )
 
 
 def _add_featnet(sub: argparse._SubParsersAction) -> None:
@@ -51,9 +67,7 @@ def _add_featnet(sub: argparse._SubParsersAction) -> None:
         default=d.orient_weight,
         help='weight of the orientation-equivariance term (stage 2; 0: paper loss)',
     )
-    ap.add_argument('--support-points', type=int, default=p.support_points)
-    ap.add_argument('--sample-points', type=int, default=p.sample_points)
-    ap.add_argument('--num-clusters', type=int, default=p.num_clusters)
+    _add_pair_args(ap, p)
     ap.add_argument(
         '--sim-fraction',
         type=float,
@@ -73,13 +87,7 @@ def _add_featnet(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_featnet(args: argparse.Namespace) -> None:
-    pair = replace(
-        PairConfig(),
-        support_points=args.support_points,
-        sample_points=args.sample_points,
-        num_clusters=args.num_clusters,
-        sim_fraction=args.sim_fraction,
-    )
+    pair = _pair_config(args, args.sim_fraction)
     cfg = FeatNetTrainConfig(
         data_root=args.data_root,
         out=args.out,
@@ -249,19 +257,12 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
     ap.add_argument('--skd-steps', type=int, default=d.skd_steps, help='step cap')
     ap.add_argument('--num-candidates', type=int, default=d.num_candidates)
     ap.add_argument('--num-keypoints', type=int, default=d.num_keypoints, help='K of the report')
-    ap.add_argument('--support-points', type=int, default=p.support_points)
-    ap.add_argument('--sample-points', type=int, default=p.sample_points)
-    ap.add_argument('--num-clusters', type=int, default=p.num_clusters)
+    _add_pair_args(ap, p)
     ap.set_defaults(run=_run_adapt)
 
 
 def _run_adapt(args: argparse.Namespace) -> None:
-    pair = PairConfig(
-        support_points=args.support_points,
-        sample_points=args.sample_points,
-        num_clusters=args.num_clusters,
-        sim_fraction=1.0,
-    )
+    pair = _pair_config(args, sim_fraction=1.0)
     cfg = AdaptConfig(
         input=args.input,
         topic=args.topic,

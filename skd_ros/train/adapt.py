@@ -36,6 +36,7 @@ import torch
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.skd import file_sha256
 from skd_ros.pipeline import PipelineConfig
+from skd_ros.replay import plain
 from skd_ros.train.adapt_data import (
     KISS_ICP,
     AdaptError,
@@ -441,7 +442,7 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, featnet: 
         'reference': ('KISS-ICP odometry poses (no ground truth)' if odometry.source == KISS_ICP
                       else f'poses of {odometry.source} (--poses, instead of KISS-ICP)'),
     }  # fmt: skip
-    results = {**summary, 'config': _plain(asdict(config)), 'rows': rows}
+    results = {**summary, 'config': plain(asdict(config)), 'rows': rows}
     (work / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
     (work / 'report.md').write_text(report_markdown(summary, rows))
     (work / 'MODEL_CARD.md').write_text(model_card(summary))
@@ -450,11 +451,3 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, featnet: 
 def _last_step(log: Path) -> int:
     steps = [json.loads(line).get('step', 0) for line in log.read_text().splitlines() if line]
     return max(steps, default=0)
-
-
-def _plain(value: object) -> object:
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value

@@ -81,16 +81,16 @@ HELD_OUT_SENSORS = ('vlp16', 'os0-128')
 HELD_OUT_WORLDS = ('indoor',)
 
 
-def sim_samplers(sources: str = 'streets') -> list[PairSampler]:
-    """Return the simulated-pair streams that training draws from (``SIM_SOURCES[sources]``)."""
+def sim_samplers(sources: str = 'streets', seed_offset: int = 0) -> list[PairSampler]:
+    """Return the simulated-pair streams ``SIM_SOURCES[sources]``, sampler seeds + offset."""
     if sources not in SIM_SOURCES:
         raise DataError(f'unknown simulated sources {sources!r}: one of {sorted(SIM_SOURCES)}')
-    return [source.sampler() for source in SIM_SOURCES[sources]]
+    return [replace(s, seed=s.seed + seed_offset).sampler() for s in SIM_SOURCES[sources]]
 
 
 def sim_validation_samplers(sources: str = 'streets') -> list[PairSampler]:
     """Return the same streams in other worlds (sampler seed + 1000): validation only."""
-    return [replace(s, seed=s.seed + 1000).sampler() for s in SIM_SOURCES[sources]]
+    return sim_samplers(sources, seed_offset=1000)
 
 
 class DataError(ValueError):

@@ -136,14 +136,10 @@ def build_cache(
             target, (source, transform) = scans[name], _moved_copy(scans[name], config, rng)
             origin = f'real:{name}'
         else:
-            k = i // 2
-            source_of = sources[k % len(sources)]
-            target, source, transform = _sim_pair(
-                samplers[k % len(sources)], k // len(sources), rng
-            )
-            origin = (
-                f'sim:{source_of.world}/{source_of.sensor}/{source_of.rig}:{k // len(sources)}'
-            )
+            index, stream = divmod(i // 2, len(sources))  # the streams in turn
+            target, source, transform = _sim_pair(samplers[stream], index, rng)
+            s = sources[stream]
+            origin = f'sim:{s.world}/{s.sensor}/{s.rig}:{index}'
         blob = {
             'target': describe_cloud(pipeline, model, target, config, 2 * i),
             'source': describe_cloud(pipeline, model, source, config, 2 * i + 1),
