@@ -7,6 +7,7 @@ import pytest
 import torch
 from conftest import shared_data
 
+from skd_ros.nn import featnet
 from skd_ros.nn.featnet import (
     DEFAULT_WEIGHTS,
     FeatNet,
@@ -213,6 +214,21 @@ def test_infer_in_bf16_stays_close_to_fp32():
     assert float(cosine.min()) > 0.98
     angle = torch.acos((fp32['orientation'] * bf16['orientation']).sum(-1).clamp(-1, 1))
     assert float(angle.median()) < math.radians(1.0)
+
+
+@pytest.mark.skipif(featnet._ONEDNN_LINEAR is None, reason='torch built without oneDNN')
+def test_fused_bf16_linear_gives_the_values_of_linear_then_relu():
+    """The oneDNN kernel of ``FeatNet.infer``'s bf16 layers is a speed-up only."""
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(8, 64, 128, generator=gen).bfloat16()
+    wb = (
+        torch.randn(256, 128, generator=gen).bfloat16(),
+        torch.randn(256, generator=gen).bfloat16(),
+    )
+    plain = torch.nn.functional.linear(x, *wb)
+    assert torch.equal(featnet._linear(x, wb), plain)
+    assert torch.equal(featnet._linear(x, wb, relu=True), plain.relu())
+    assert torch.equal(featnet._linear(x, (wb[0], None)), torch.nn.functional.linear(x, wb[0]))
 
 
 def test_infer_refuses_training_mode_and_saliency_without_description():
