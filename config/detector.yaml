@@ -5,7 +5,8 @@
 skd_detector:
   ros__parameters:
     autostart: true             # configure + activate on start; false: wait for `ros2 lifecycle set`
-    detector: skd               # skd, skd_nms, featnet, random, saliency, elf, iss
+    detector: skd_fast          # skd_fast (SKD's student: online), skd (the paper's), skd_nms,
+                                # featnet, random, saliency, elf, iss
     num_keypoints: 512          # keypoints per scan (at most)
     score_threshold: 0.0        # keep keypoints whose score is at least this
     nms_radius: 0.5             # m, non-maximum suppression radius (0: off)
@@ -18,6 +19,7 @@ skd_detector:
     precision: auto             # auto: bf16 where native (AMX, AVX-512 BF16, CUDA) | fp32 | bf16
     featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt
     skd_weights: ''             # empty: the shipped skd_ros/weights/skd.pt (skd, skd_nms)
+    skd_fast_weights: ''        # empty: the shipped skd_ros/weights/skd_fast.pt (skd_fast)
     seed: 0
     frame_id: ''                # empty: copy the input frame
     max_input_points: 1000000   # larger clouds are randomly subsampled first (warned, counted)

@@ -35,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--num-candidates', type=int, default=None)
     p.add_argument('--featnet-weights', default=None, help='default: shipped')
     p.add_argument('--skd-weights', default=None, help='default: shipped')
+    p.add_argument('--skd-fast-weights', default=None, help='default: shipped')
     args = p.parse_args(argv)
     if not args.scan.is_file():
         print(f'bench_pipeline_run: {args.scan}: no such scan', file=sys.stderr)
@@ -43,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     fields = {'detector': args.detector}
     if args.precision != '-':
         fields['precision'] = args.precision
-    for name in ('num_candidates', 'featnet_weights', 'skd_weights'):
+    for name in ('num_candidates', 'featnet_weights', 'skd_weights', 'skd_fast_weights'):
         if getattr(args, name) is not None:
             fields[name] = getattr(args, name)
     pipeline = Pipeline(PipelineConfig(**fields))

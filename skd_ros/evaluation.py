@@ -424,6 +424,9 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
     parser.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
     parser.add_argument(
+        '--skd-fast-weights', default=None, help='skd_fast student weights (default: shipped)'
+    )
+    parser.add_argument(
         '--num-candidates',
         type=int,
         default=PipelineConfig.num_candidates,
@@ -443,6 +446,7 @@ def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
         device=args.device,
         featnet_weights=args.weights,
         skd_weights=args.skd_weights,
+        skd_fast_weights=args.skd_fast_weights,
         num_candidates=args.num_candidates,
         precision=args.precision,
         **fields,

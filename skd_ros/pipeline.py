@@ -23,6 +23,8 @@ from skd_ros.detectors import available_detectors, make_detector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, PRECISIONS, FeatNet
 from skd_ros.nn.ops import voxel_downsample
 
+WEIGHTS_FIELDS = ('featnet_weights', 'skd_weights', 'skd_fast_weights')  # None: shipped
+
 
 class ConfigError(ValueError):
     """A pipeline parameter is missing, of the wrong type or out of range."""
@@ -32,7 +34,7 @@ class ConfigError(ValueError):
 class PipelineConfig:
     """Every knob of the pipeline; ``validate()`` is the one place that checks them."""
 
-    detector: str = 'skd'
+    detector: str = 'skd_fast'  # the distilled student; 'skd' is the paper's method
     num_keypoints: int = 512
     score_threshold: float = 0.0  # absolute floor on the detector score
     nms_radius: float = 0.5  # m; 0 disables NMS (detectors that use it)
@@ -45,6 +47,7 @@ class PipelineConfig:
     precision: str = 'auto'  # detection branch: auto (bf16 where native), fp32, bf16
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
     skd_weights: str | None = None  # None: the shipped skd_ros/weights/skd.pt (skd detectors)
+    skd_fast_weights: str | None = None  # None: the shipped skd_ros/weights/skd_fast.pt
     seed: int = 0
 
     def validate(self) -> PipelineConfig:
@@ -72,7 +75,7 @@ class PipelineConfig:
             _fail('device', self.device, "'cpu' (CUDA is not available here)")
         if self.precision not in PRECISIONS:
             _fail('precision', self.precision, f'one of {PRECISIONS}')
-        for name in ('featnet_weights', 'skd_weights'):
+        for name in WEIGHTS_FIELDS:
             value = getattr(self, name)
             if value is not None and not Path(value).is_file():
                 _fail(name, value, 'an existing weights file or None')
@@ -82,7 +85,7 @@ class PipelineConfig:
     def from_dict(cls, values: dict[str, Any]) -> PipelineConfig:
         """Build and validate from a YAML/ROS-parameter dict; unknown keys are an error.
 
-        An empty string for ``featnet_weights`` or ``skd_weights`` means the shipped weights (ROS
+        An empty string for a ``WEIGHTS_FIELDS`` field means the shipped weights (ROS
         parameters cannot be None). Integers given for float fields are accepted.
         """
         known = {f.name: f for f in fields(cls)}
@@ -90,7 +93,7 @@ class PipelineConfig:
         if unknown:
             raise ConfigError(f'unknown pipeline parameter(s) {unknown}; known: {sorted(known)}')
         values = dict(values)
-        for name in ('featnet_weights', 'skd_weights'):
+        for name in WEIGHTS_FIELDS:
             if values.get(name) == '':
                 values[name] = None
         for name, value in values.items():

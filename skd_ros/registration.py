@@ -63,6 +63,9 @@ class RegistrationResult:
     ``inliers`` is the inlier mask of the best hypothesis (as the reference reports it);
     ``transform`` is the least-squares refit on those inliers. ``success`` means a model with at
     least three inliers was found, not that the pose is right (see ``pose_errors``).
+    ``distinct_inliers`` (set by ``register``): the source points among the inliers, each
+    counted once; several target keypoints matched to one source point support a pose no more
+    than one does (the odometry's failure policy reads this count).
     """
 
     transform: np.ndarray
@@ -72,6 +75,7 @@ class RegistrationResult:
     iterations: int
     time_ms: float
     success: bool
+    distinct_inliers: int | None = None
 
 
 @dataclass
@@ -341,6 +345,7 @@ def register(
         result = kiss_matcher_solve(source, target, config.inlier_threshold)
     else:
         result = ransac(source, target, config)
+    result.distinct_inliers = int(np.unique(matches[result.inliers, 1]).size)
     result.time_ms = _ms_since(start)
     return result
 

@@ -31,6 +31,7 @@ from std_msgs.msg import Header  # noqa: E402
 
 from skd_ros.cloud import create_cloud, points_from_xyz, read_points  # noqa: E402
 from skd_ros.nodes.messages import descriptor_fields, descriptors_from_cloud  # noqa: E402
+from skd_ros.pipeline import PipelineConfig  # noqa: E402
 
 K = 128
 ROS_BUILTIN = {'use_sim_time', 'start_type_description_service'}  # every rclpy node has them
@@ -244,14 +245,16 @@ def _rss_mb(pid: int) -> float:
 def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans):
     """Scans at 20 Hz to a slower detector: drops counted, newest processed, memory bounded."""
     probe, process = detector
-    # every candidate scored (8192, not 1024): far slower than 20 Hz on any CPU we test on,
-    # which the default test settings no longer are since the fused saliency pass
-    results = probe.tester.set_parameters('skd_detector', num_candidates=8192)
+    # the paper's SKD at 8192 candidates: far slower than 20 Hz on any CPU we test on, which
+    # the default detector (skd_fast) at the test settings is not
+    results = probe.tester.set_parameters('skd_detector', detector='skd', num_candidates=8192)
     assert all(r.successful for r in results), results
     try:
         _burst_against_a_slower_detector(probe, process, scans)
     finally:
-        probe.tester.set_parameters('skd_detector', num_candidates=1024)
+        probe.tester.set_parameters(
+            'skd_detector', detector=PipelineConfig.detector, num_candidates=1024
+        )
 
 
 def _burst_against_a_slower_detector(probe, process, scans) -> None:

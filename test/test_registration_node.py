@@ -55,6 +55,23 @@ def test_chain_recovers_exact_motion():
         np.testing.assert_allclose(step.pose, pose, atol=1e-5)
 
 
+def test_inliers_on_one_source_point_count_once():
+    """A dense cluster of reference keypoints matched to one scan point is one inlier."""
+    xyz, descriptor = observe(np.eye(4))
+    scan_xyz, scan_descriptor = xyz[:8], descriptor[:8]
+    # the reference: the same 8 points, and 20 more keypoints within 0.3 m of the first one,
+    # whose descriptors are nearest to its descriptor
+    cluster = xyz[0] + rng.uniform(-0.15, 0.15, (20, 3)).astype(np.float32)
+    near = descriptor[0] + 0.05 * rng.normal(size=(20, descriptor.shape[1]))
+    near /= np.linalg.norm(near, axis=1, keepdims=True)
+    reference = np.r_[xyz[:8], cluster], np.r_[descriptor[:8], near]
+    chain = OdometryChain(OdometryConfig(min_inliers=12))
+    assert chain.step(*reference).ok  # the first scan anchors the chain
+    step = chain.step(scan_xyz, scan_descriptor)
+    assert step.result.num_inliers == 28 and step.result.distinct_inliers == 8
+    assert not step.ok and '8 distinct inliers < min_inliers 12' in step.status
+
+
 @pytest.mark.parametrize('policy', ['hold', 'constant_velocity'])
 def test_failed_scan_gets_a_prediction_and_never_becomes_the_reference(policy):
     chain = OdometryChain(OdometryConfig(on_failure=policy))

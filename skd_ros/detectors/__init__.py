@@ -20,6 +20,7 @@ from skd_ros.detectors.skd import (
     SkdDetector,
     SkdNmsDetector,
 )
+from skd_ros.detectors.skd_fast import SkdFastDetector
 
 if TYPE_CHECKING:
     from skd_ros.pipeline import PipelineConfig
@@ -29,6 +30,7 @@ DETECTORS: dict[str, type[Detector]] = {
     RandomDetector.name: RandomDetector,
     SkdDetector.name: SkdDetector,
     SkdNmsDetector.name: SkdNmsDetector,
+    SkdFastDetector.name: SkdFastDetector,
     SaliencyDetector.name: SaliencyDetector,
     ElfDetector.name: ElfDetector,
     IssDetector.name: IssDetector,

@@ -70,17 +70,21 @@ class SkdDetector(Detector):
             warnings.simplefilter('always')
             self.net = SkdNet.load(weights, featnet, strict_featnet=False, device=config.device)
 
-    def likelihood(
+    def logits(
         self, cloud: torch.Tensor, model: FeatNet, candidates: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Keypoint likelihood (M,) and descriptors (M,D) of the ``candidates`` of ``cloud``."""
+        """Keypoint logits (M,) and descriptors (M,D) of the ``candidates`` of ``cloud``.
+
+        The likelihood is the logits' sigmoid (also the teacher of ``skd_fast``).
+        """
         c = self.net.config
-        result = cached_saliency(model, cloud, candidates, c.mode, (c.layer,), self.dtype)
+        with torch.inference_mode(False):
+            result = cached_saliency(model, cloud, candidates, c.mode, (c.layer,), self.dtype)
         with torch.no_grad():
             logits = self.net(
                 cloud[candidates][None], result.score[c.layer][None], result.descriptor[None]
             )
-        return torch.sigmoid(logits[0]), result.descriptor
+        return logits[0], result.descriptor
 
     def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:
         """Top ``k`` candidates by likelihood (>= ``score_threshold``)."""
@@ -88,8 +92,8 @@ class SkdDetector(Detector):
         if n == 0 or k <= 0:
             return empty_selection(cloud.device)
         candidates = random_subset(n, self.config.num_candidates, self.config.seed, cloud.device)
-        with torch.inference_mode(False):
-            prob, descriptor = self.likelihood(cloud, model, candidates)
+        logits, descriptor = self.logits(cloud, model, candidates)
+        prob = torch.sigmoid(logits)
         if self.use_nms and self.config.nms_radius > 0:
             keep = radius_nms(cloud[candidates], prob, self.config.nms_radius, NMS_MAX_NEIGHBORS)
         else:

@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--gt-topic', default=None, help='pose topic of a bag (ground truth)')
     parser.add_argument('--out', default='build/demo', help='folder for the picture')
     parser.add_argument('--scans', type=int, default=None, help='use the first N scans')
-    parser.add_argument('--detector', default='skd')
+    parser.add_argument('--detector', default=PipelineConfig.detector)
     parser.add_argument('--num-keypoints', type=int, default=256)
     parser.add_argument('--num-candidates', type=int, default=PipelineConfig.num_candidates)
     args = parser.parse_args(argv)

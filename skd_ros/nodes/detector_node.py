@@ -42,6 +42,7 @@ from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.detectors import available_detectors
 from skd_ros.nn.featnet import FeatNet, WeightsError
 from skd_ros.nn.skd import SkdNet
+from skd_ros.nn.skd_fast import SkdFastNet
 from skd_ros.nodes.common import (
     ScanNode,
     ScanStats,
@@ -54,7 +55,7 @@ from skd_ros.nodes.common import (
     spin,
 )
 from skd_ros.nodes.messages import descriptors_cloud, keypoints_cloud
-from skd_ros.pipeline import ConfigError, Pipeline, PipelineConfig
+from skd_ros.pipeline import WEIGHTS_FIELDS, ConfigError, Pipeline, PipelineConfig
 
 NODE_NAME = 'skd_detector'
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -119,6 +120,7 @@ PIPELINE_PARAMETERS: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     'featnet_weights': ('3DFeat-Net weights file; empty: the shipped weights', {}),
     'skd_weights': ('SKD weights file (skd detectors); empty: the shipped weights', {}),
+    'skd_fast_weights': ('skd_fast student weights file; empty: the shipped weights', {}),
     'seed': ('random seed (sampling, random detector)', {}),
 }
 
@@ -147,7 +149,7 @@ class DetectorNode(ScanNode):
         defaults = PipelineConfig()
         for name, (description, ranges) in PIPELINE_PARAMETERS.items():
             value = getattr(defaults, name)
-            if name in ('featnet_weights', 'skd_weights') and value is None:
+            if name in WEIGHTS_FIELDS and value is None:
                 value = ''
             self.declare_parameter(
                 name, value, ParameterDescriptor(description=description, **ranges)
@@ -410,6 +412,8 @@ def _check_weights(changes: dict[str, Any]) -> None:
         FeatNet.load(changes['featnet_weights'])
     if changes.get('skd_weights'):
         SkdNet.load(changes['skd_weights'])
+    if changes.get('skd_fast_weights'):
+        SkdFastNet.load(changes['skd_fast_weights'])
 
 
 def _fmt(value: Any) -> str:

@@ -6,13 +6,14 @@ Each scan is registered (matching, then RANSAC or KISS-Matcher's solver as ``sol
 keyframe once it is ``keyframe_distance`` metres or ``keyframe_angle_deg`` degrees from the last
 one). ``pose = reference.pose @ T_reference_scan``.
 
-Failure policy: a registration with fewer than ``min_inliers`` inliers or an inlier ratio below
-``min_inlier_ratio`` is a failure. Its scan gets a *predicted* pose (``on_failure='hold'``: the
-previous pose; ``'constant_velocity'``: the previous pose times the last good per-scan motion)
-and never becomes a reference, so a bad registration cannot enter the pose chain; the next scan
-is matched against the last good reference again. After ``max_failures`` failures in a row the
-reference is re-anchored at the current scan and its predicted pose (the chain then continues
-from that guess, and says so).
+Failure policy: a registration with fewer than ``min_inliers`` inliers (distinct source points:
+a garbage cloud whose one point matches a dense cluster of reference keypoints gathers many
+inliers on that point alone) or an inlier ratio below ``min_inlier_ratio`` is a failure. Its
+scan gets a *predicted* pose (``on_failure='hold'``: the previous pose; ``'constant_velocity'``:
+the previous pose times the last good per-scan motion) and never becomes a reference, so a bad
+registration cannot enter the pose chain; the next scan is matched against the last good
+reference again. After ``max_failures`` failures in a row the reference is re-anchored at the
+current scan and its predicted pose (the chain then continues from that guess, and says so).
 """
 
 from __future__ import annotations
@@ -152,8 +153,11 @@ class OdometryChain:
 
     def _judge(self, result: RegistrationResult) -> tuple[bool, str]:
         config = self.config
-        if not result.success or result.num_inliers < config.min_inliers:
-            return False, f'{result.num_inliers} inliers < min_inliers {config.min_inliers}'
+        distinct = result.distinct_inliers
+        if distinct is None:  # a result not made by ``register``: every inlier counts
+            distinct = result.num_inliers
+        if not result.success or distinct < config.min_inliers:
+            return False, f'{distinct} distinct inliers < min_inliers {config.min_inliers}'
         if result.inlier_ratio < config.min_inlier_ratio:
             return False, (
                 f'inlier ratio {result.inlier_ratio:.3f} < min_inlier_ratio '

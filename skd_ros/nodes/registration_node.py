@@ -307,6 +307,7 @@ class RegistrationNode(ScanNode):
         if step.result is not None:
             values.update(
                 inliers=step.result.num_inliers,
+                distinct_inliers=step.result.distinct_inliers,
                 inlier_ratio=f'{step.result.inlier_ratio:.4f}',
                 iterations=step.result.iterations,
                 ransac_time_ms=f'{step.result.time_ms:.1f}',

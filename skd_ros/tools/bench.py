@@ -1,6 +1,7 @@
 """skd_bench: per-stage latency and peak memory of every pipeline on the same scans, one run.
 
-    skd_bench [--target 000000.bin --source 000001.bin] [--detectors skd,featnet,elf,iss,random]
+    skd_bench [--target 000000.bin --source 000001.bin]
+        [--detectors skd_fast,skd,featnet,elf,iss,random]
         [--num-keypoints 512] [--points 10000,30000,60000,90000,130000] [--k-sweep 128,...]
         [--repeats 3] [--device cpu|cuda] [--json OUT.json]
 
@@ -13,8 +14,8 @@ own stage timers). Stages: preprocess, detect, describe, match, RANSAC; the medi
 ``--repeats`` runs after one warm-up (sweeps: one run each, in the warm process), wall and CPU time
 (``time.process_time``: the CPU may be shared; the load average is printed beside every timing).
 Each pipeline runs in its own subprocess, so its peak RSS (and CUDA peak) is its own. Scaling:
-the SKD pipeline and ``iss+fpfh`` on 10k-130k input points (scan pair merged, then subsampled) and
-over K. Ratios are printed against the first detector.
+the default (``skd_fast``) pipeline and ``iss+fpfh`` on 10k-130k input points (scan pair
+merged, then subsampled) and over K. Ratios are printed against the first detector.
 """
 
 from __future__ import annotations
@@ -45,11 +46,13 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument('--target', default=str(DATA / '000000.bin'), help='KITTI .bin scan')
     p.add_argument('--source', default=str(DATA / '000001.bin'), help='KITTI .bin scan')
-    p.add_argument('--detectors', default='skd,featnet,elf,iss,random')
+    p.add_argument('--detectors', default='skd_fast,skd,featnet,elf,iss,random')
     p.add_argument('--num-keypoints', type=int, default=512)
     p.add_argument('--points', default='10000,30000,60000,90000,130000')
     p.add_argument('--k-sweep', default='128,256,512,1024')
-    p.add_argument('--scaling', default=f'skd,{ISS_FPFH}', help="pipelines to sweep, or 'none'")
+    p.add_argument(
+        '--scaling', default=f'skd_fast,{ISS_FPFH}', help="pipelines to sweep, or 'none'"
+    )
     p.add_argument('--repeats', type=int, default=3)
     p.add_argument('--device', default='cpu')
     p.add_argument('--json', default=None, help='also write the results here')

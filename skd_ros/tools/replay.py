@@ -2,7 +2,8 @@
 
     skd_replay INPUT [--topic T] [--pairs FILE | --gt-topic T | --poses FILE]
         [--pair-mode consecutive|within:METRES|every:N] [--random-yaw]
-        [--detectors skd,featnet,random] [--num-keypoints 128,256,512,1024] [--device cpu|cuda]
+        [--detectors skd_fast,skd,featnet,random] [--num-keypoints 128,256,512,1024]
+        [--device cpu|cuda]
         [--workers N] [--out DIR] [--write-bag OUT.mcap] [--resume RUN_DIR] [--strict]
 
 INPUT: a rosbag2 (folder, .mcap, .db3), a ROS1 .bag, a KITTI-style folder, a 3DFeat-Net folder
@@ -72,7 +73,9 @@ def parser() -> argparse.ArgumentParser:
     truth.add_argument('--poses', help='KITTI-format poses file, sensor frame, one per scan')
     p.add_argument('--pair-mode', default='consecutive', help='consecutive, within:M, every:N')
     p.add_argument('--random-yaw', action='store_true', help='rotate each source by a random yaw')
-    p.add_argument('--detectors', default='skd,featnet,random', help='comma list of detectors')
+    p.add_argument(
+        '--detectors', default='skd_fast,skd,featnet,random', help='comma list of detectors'
+    )
     p.add_argument('--reference', default='iss+fpfh',
                    help="reference row(s), comma list (e.g. iss+fpfh,kiss-matcher), or "
                         "'none'")  # fmt: skip

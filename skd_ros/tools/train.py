@@ -1,8 +1,9 @@
 """``skd_train``: train the networks.
 
 Sub-commands: ``featnet`` (3DFeat-Net), ``context`` (SKD context pretraining; builds the cached
-SKD pairs first where missing), ``skd`` (SKD end to end) and ``adapt`` (both networks tuned to
-one unlabelled recording, ``skd_ros.train.adapt``). The CLI only parses arguments into a config
+SKD pairs first where missing), ``skd`` (SKD end to end), ``fast`` (the ``skd_fast`` student
+distilled from SKD) and ``adapt`` (both networks tuned to one unlabelled recording,
+``skd_ros.train.adapt``). The CLI only parses arguments into a config
 dataclass and calls the training function.
 """
 
@@ -12,9 +13,12 @@ import argparse
 import shlex
 import sys
 
+from skd_ros.nn.skd_fast import FastConfig
 from skd_ros.train.adapt import AdaptConfig, run_adapt
 from skd_ros.train.context_loop import ContextTrainConfig, train_context
 from skd_ros.train.data import SIM_SOURCES, PairConfig
+from skd_ros.train.fast_data import FastDataConfig, build_fast_cache
+from skd_ros.train.fast_loop import FastTrainConfig, train_fast
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
 from skd_ros.train.skd_data import SkdDataConfig, build_cache
 from skd_ros.train.skd_loop import SkdTrainConfig, ablation, train_skd
@@ -208,6 +212,50 @@ def _run_skd(args: argparse.Namespace) -> None:
     print(f'run folder: {train_skd(ablation(cfg, args.inputs), resume=args.resume)}')
 
 
+def _add_fast(sub: argparse._SubParsersAction) -> None:
+    d = FastTrainConfig()
+    ap = sub.add_parser(
+        'fast', help='distil the skd_fast student from SKD (builds its cached pairs first)'
+    )
+    _add_skd_data(ap)
+    pairs = d.data.pairs
+    ap.set_defaults(cache=d.data.cache, sim_sources=pairs.sim_sources, num_pairs=pairs.num_pairs)
+    ap.add_argument('--skd-weights', default=d.data.skd_weights, help='the teacher SKD weights')
+    ap.add_argument('--out', default=d.out, help='run folder (skd_fast.pt is written there)')
+    ap.add_argument('--lr', type=float, default=d.lr)
+    ap.add_argument('--batch', type=int, default=d.batch, help='candidates per step')
+    ap.add_argument(
+        '--label-weight', type=float, default=d.label_weight, help="weight of SKD's own labels"
+    )
+    ap.add_argument('--max-steps', type=int, default=d.max_steps)
+    ap.add_argument('--val-every', type=int, default=d.val_every)
+    ap.add_argument(
+        '--scales', type=float, nargs='+', default=d.student.scales, help='feature scales, m'
+    )
+    ap.add_argument('--hidden', type=int, default=d.student.hidden, help='MLP width')
+    ap.set_defaults(run=_run_fast)
+
+
+def _run_fast(args: argparse.Namespace) -> None:
+    d = FastTrainConfig()
+    data = FastDataConfig(skd_weights=args.skd_weights, pairs=_data_config(args), cache=args.cache)
+    build_fast_cache(data)
+    cfg = FastTrainConfig(
+        out=args.out,
+        data=data,
+        lr=args.lr,
+        batch=args.batch,
+        label_weight=args.label_weight,
+        max_steps=args.max_steps,
+        max_minutes=d.max_minutes if args.max_minutes is None else args.max_minutes,
+        val_every=args.val_every,
+        student=FastConfig(scales=tuple(args.scales), hidden=args.hidden),
+        seed=args.seed,
+        threads=args.threads,
+    )
+    print(f'run folder: {train_fast(cfg, resume=args.resume)}')
+
+
 def _add_adapt(sub: argparse._SubParsersAction) -> None:
     d = AdaptConfig(input='')
     p = d.pair
@@ -305,6 +353,7 @@ def main(argv: list[str] | None = None) -> None:
     _add_featnet(sub)
     _add_context(sub)
     _add_skd(sub)
+    _add_fast(sub)
     _add_adapt(sub)
     argv = sys.argv[1:] if argv is None else argv
     args = parser.parse_args(argv)

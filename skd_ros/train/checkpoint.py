@@ -39,3 +39,32 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if not isinstance(state, dict):
         raise CheckpointError(f'{path}: a checkpoint is a dict, this holds {type(state).__name__}')
     return state
+
+
+def save_training(
+    path: Path,
+    modules: dict[str, torch.nn.Module],
+    opt: torch.optim.Optimizer,
+    generator: torch.Generator,
+    step: int,
+    best: float,
+) -> None:
+    """Checkpoint a training loop: its ``modules`` by name, optimizer, RNG, step and best score."""
+    state = {name: module.state_dict() for name, module in modules.items()}
+    state.update(opt=opt.state_dict(), step=step, best=best, generator=generator.get_state())
+    save_checkpoint(state, path)
+
+
+def restore_training(
+    path: Path,
+    modules: dict[str, torch.nn.Module],
+    opt: torch.optim.Optimizer,
+    generator: torch.Generator,
+) -> tuple[int, float]:
+    """Load what ``save_training`` wrote into the loop's objects; return (step, best)."""
+    state = load_checkpoint(path)
+    for name, module in modules.items():
+        module.load_state_dict(state[name])
+    opt.load_state_dict(state['opt'])
+    generator.set_state(state['generator'])
+    return state['step'], state['best']

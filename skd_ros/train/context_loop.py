@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from skd_ros.nn.skd import PCA, file_sha256
 from skd_ros.nn.xconv import ContextConfig, ContextNet
-from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
+from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
 
 
@@ -66,18 +66,14 @@ def train_context(cfg: ContextTrainConfig, resume: bool = False) -> Path:
     pca = PCA.fit(torch.cat([c['descriptor'] for c in train]), cfg.variance)
     net = ContextNet(cfg.context)
     decoder = nn.Linear(cfg.context.latent, pca.components.shape[0])
+    modules = {'net': net, 'decoder': decoder}
     params = [*net.parameters(), *decoder.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     step, best = 0, float('inf')
     ckpt_path = out / 'checkpoint.pt'
     if resume and ckpt_path.is_file():
-        ckpt = load_checkpoint(ckpt_path)
-        net.load_state_dict(ckpt['net'])
-        decoder.load_state_dict(ckpt['decoder'])
-        opt.load_state_dict(ckpt['opt'])
-        step, best = ckpt['step'], ckpt['best']
-        generator.set_state(ckpt['generator'])
+        step, best = restore_training(ckpt_path, modules, opt, generator)
 
     def loss_of(cloud: dict, augment: bool) -> torch.Tensor:
         xyz = random_yaw(cloud['xyz'], generator) if augment else cloud['xyz']
@@ -103,17 +99,7 @@ def train_context(cfg: ContextTrainConfig, resume: bool = False) -> Path:
                 best = record['val_mse']
                 _save_context(out / 'context.pt', net, pca, cfg, step, best)
         if step % cfg.checkpoint_every == 0:
-            save_checkpoint(
-                {
-                    'net': net.state_dict(),
-                    'decoder': decoder.state_dict(),
-                    'opt': opt.state_dict(),
-                    'step': step,
-                    'best': best,
-                    'generator': generator.get_state(),
-                },
-                ckpt_path,
-            )
+            save_training(ckpt_path, modules, opt, generator, step, best)
         log.write(json.dumps(record) + '\n')
         log.flush()
     bar.close()

@@ -98,6 +98,30 @@ def _sim_pair(sampler, index: int, rng: np.random.Generator):
     return pair.target, source, pair.T_target_source @ np.linalg.inv(yaw)
 
 
+class PairSource:
+    """The raw clouds of SKD's training pairs (real scans and ``sim_sources`` streams)."""
+
+    def __init__(self, config: SkdDataConfig) -> None:
+        self.config = config
+        self.scans = load_real_scans(Path(config.real_root))
+        self.names = sorted(self.scans)
+        self.sources = [
+            replace(s, seed=s.seed + config.seed) for s in SIM_SOURCES[config.sim_sources]
+        ]
+        self.samplers = [s.sampler(negatives=False) for s in self.sources]
+
+    def pair(self, i: int, rng: np.random.Generator):
+        """Pair ``i``: (target, source, T_target_source, origin); even real, odd simulated."""
+        if i % 2 == 0:
+            name = self.names[(i // 2) % len(self.names)]
+            source, transform = _moved_copy(self.scans[name], self.config, rng)
+            return self.scans[name], source, transform, f'real:{name}'
+        index, stream = divmod(i // 2, len(self.sources))  # the streams in turn
+        target, source, transform = _sim_pair(self.samplers[stream], index, rng)
+        s = self.sources[stream]
+        return target, source, transform, f'sim:{s.world}/{s.sensor}/{s.rig}:{index}'
+
+
 def describe_cloud(
     pipeline: Pipeline, model: FeatNet, points: np.ndarray, config: SkdDataConfig, seed: int
 ) -> dict[str, torch.Tensor]:
@@ -122,24 +146,13 @@ def build_cache(
     # the preprocessing and the 3DFeat-Net only: no detector weights to load
     pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=config.featnet_weights))
     model = pipeline.model
-    scans = load_real_scans(Path(config.real_root))
-    names = sorted(scans)
-    sources = [replace(s, seed=s.seed + config.seed) for s in SIM_SOURCES[config.sim_sources]]
-    samplers = [s.sampler(negatives=False) for s in sources]
+    pairs = PairSource(config)
     todo = [i for i in range(worker, config.num_pairs, workers)]
     for i in tqdm(todo, disable=not progress, desc='skd cache', unit='pair'):
         if (out / f'pair_{i:05d}.pt').is_file():
             continue
         rng = np.random.default_rng([config.seed, 0x5CD, i])
-        if i % 2 == 0:
-            name = names[(i // 2) % len(names)]
-            target, (source, transform) = scans[name], _moved_copy(scans[name], config, rng)
-            origin = f'real:{name}'
-        else:
-            index, stream = divmod(i // 2, len(sources))  # the streams in turn
-            target, source, transform = _sim_pair(samplers[stream], index, rng)
-            s = sources[stream]
-            origin = f'sim:{s.world}/{s.sensor}/{s.rig}:{index}'
+        target, source, transform, origin = pairs.pair(i, rng)
         blob = {
             'target': describe_cloud(pipeline, model, target, config, 2 * i),
             'source': describe_cloud(pipeline, model, source, config, 2 * i + 1),

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from skd_ros.nn.saliency import LAYERS
 from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
-from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
+from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.context_loop import random_yaw
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
 
@@ -174,11 +174,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     step, best = 0, -1.0
     ckpt_path = out / 'checkpoint.pt'
     if resume and ckpt_path.is_file():
-        ckpt = load_checkpoint(ckpt_path)
-        net.load_state_dict(ckpt['net'])
-        opt.load_state_dict(ckpt['opt'])
-        step, best = ckpt['step'], ckpt['best']
-        generator.set_state(ckpt['generator'])
+        step, best = restore_training(ckpt_path, {'net': net}, opt, generator)
     info = {
         'layer': layer,
         'layer_sweep_val_ms': sweep,
@@ -226,16 +222,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
             if record['val_ms'] > best:
                 best = record['val_ms']
                 net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
-            save_checkpoint(
-                {
-                    'net': net.state_dict(),
-                    'opt': opt.state_dict(),
-                    'step': step,
-                    'best': best,
-                    'generator': generator.get_state(),
-                },
-                ckpt_path,
-            )
+            save_training(ckpt_path, {'net': net}, opt, generator, step, best)
         log.write(json.dumps(record) + '\n')
         log.flush()
     bar.close()

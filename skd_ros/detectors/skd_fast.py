@@ -1,0 +1,48 @@
+"""``skd_fast``: SKD's likelihood predicted by a forward-only student (``skd_ros.nn.skd_fast``).
+
+It scores every point of the preprocessed cloud (``max_points`` bounds the work; there is no
+random candidate subset, ``num_candidates`` does not apply), from their local shape alone, and
+keeps the top K with a likelihood >= ``score_threshold``; the 3DFeat-Net then runs at those K
+only (orientation and descriptor, in the pipeline's describe stage). Scoring every point is
+what makes it repeatable: a random subset misses a salient structure in one scan of a pair.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import TYPE_CHECKING
+
+import torch
+
+from skd_ros.detectors.base import Detector, Selection, empty_selection
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS
+from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
+
+if TYPE_CHECKING:
+    from skd_ros.nn.featnet import FeatNet
+    from skd_ros.pipeline import PipelineConfig
+
+
+class SkdFastDetector(Detector):
+    """Student likelihood at every point, threshold, top K; the 3DFeat-Net at those K only."""
+
+    name = 'skd_fast'
+
+    def __init__(self, config: PipelineConfig) -> None:
+        super().__init__(config)
+        featnet = config.featnet_weights or DEFAULT_WEIGHTS
+        weights = config.skd_fast_weights or DEFAULT_FAST_WEIGHTS
+        with warnings.catch_warnings():
+            warnings.simplefilter('always')
+            self.net = SkdFastNet.load(weights, featnet, device=config.device)
+
+    def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:
+        """Top ``k`` candidates by the student's likelihood (>= ``score_threshold``)."""
+        n = cloud.shape[0]
+        if n == 0 or k <= 0:
+            return empty_selection(cloud.device)
+        with torch.no_grad():
+            prob = torch.sigmoid(self.net.score(cloud))
+        keep = torch.argsort(prob, descending=True, stable=True)
+        keep = keep[prob[keep] >= self.config.score_threshold][:k]
+        return Selection(keep, prob[keep].float())

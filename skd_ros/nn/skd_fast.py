@@ -1,0 +1,237 @@
+"""skd_fast: a forward-only student of SKD that scores points from their local shape alone.
+
+SKD's likelihood needs the 3DFeat-Net's detection branch, its description branch and the
+saliency's backward pass at every candidate (~90 % of a scan's cost). The student predicts that
+likelihood from cheap, yaw-invariant statistics of the points around each candidate, so the
+3DFeat-Net runs only at the K keypoints it keeps. Features (``shape_features``), per scale ``h``
+in ``scales`` (a smooth neighbourhood about 2h wide, interpolated from an h grid): its point
+count, spread, vertical share, horizontal anisotropy, tilt coupling and normalised eigenvalues,
+and the point's offset from its mean (height and horizontal distance); plus the range and height
+of the point in the sensor frame. A small MLP
+maps them to SKD's logit; it is trained by distillation (``skd_ros.train.fast_loop``). The
+weights file names the SKD and 3DFeat-Net files it was distilled for (SHA-256).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from skd_ros.nn.featnet import WeightsError, check_weights_file
+from skd_ros.nn.skd import file_sha256
+
+DEFAULT_FAST_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'skd_fast.pt'
+SCALE_FEATURES = 10  # per scale: 8 of the neighbourhood's shape, 2 of the point in it
+_KEY_BASE = 1 << 20  # cells per axis in a key (+-5e5 cells: 250 km at 0.5 m)
+
+
+@dataclass(frozen=True)
+class FastConfig:
+    """Grid edges (m) of the shape features and the MLP's width."""
+
+    scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+    hidden: int = 64
+
+    def __post_init__(self) -> None:
+        if not self.scales or min(self.scales) <= 0 or self.hidden < 1:
+            raise ValueError(f'FastConfig: scales must be > 0 and hidden >= 1: {self}')
+
+    @property
+    def feature_dim(self) -> int:
+        """Width of ``shape_features``' rows."""
+        return 2 + len(self.scales) * SCALE_FEATURES
+
+
+def shape_features(
+    cloud: torch.Tensor, scales: tuple[float, ...], rows: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Features (M, 2 + 10 len(scales)) float32 of the points ``rows`` of ``cloud`` (N,3).
+
+    ``rows`` None: every point. The cell moments are summed over all points; only the rows
+    asked for are interpolated.
+    """
+    cloud = cloud.float()
+    at = cloud if rows is None else cloud[rows]
+    parts = [at.norm(dim=1, keepdim=True).log1p(), at[:, 2:3]]
+    parts += [_local_shape(cloud, at, h) for h in scales]
+    return torch.cat(parts, dim=1)
+
+
+def _cell_key(cell: torch.Tensor) -> torch.Tensor:
+    q = cell.long() + _KEY_BASE // 2
+    return (q[:, 0] * _KEY_BASE + q[:, 1]) * _KEY_BASE + q[:, 2]
+
+
+def _moments(x: torch.Tensor) -> torch.Tensor:
+    """Rows [1, x, y, z, xx, xy, xz, yy, yz, zz] (N,10) of offsets ``x`` (N,3)."""
+    a, b, c = x.unbind(1)
+    ones = torch.ones_like(a)
+    return torch.stack([ones, a, b, c, a * a, a * b, a * c, b * b, b * c, c * c], dim=1)
+
+
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # the six second moments
+_UPPER = torch.tensor([3 * i + j for i, j in _PAIRS])  # their places in a flat 3x3
+_CORNERS = torch.cartesian_prod(*[torch.tensor([0.0, 1.0])] * 3)  # (8,3) trilinear corners
+
+
+def _local_shape(cloud: torch.Tensor, at: torch.Tensor, h: float) -> torch.Tensor:
+    """Return the 10 features of scale ``h`` at the points ``at`` (M,3).
+
+    Point moments are summed per cell of edge ``h`` (about the cell centre, in cell units) and
+    interpolated trilinearly at each point from the 8 cells around it, shifted to the point:
+    a smooth 2h-wide neighbourhood, so that the features move little when the grid does.
+    """
+    grid = cloud / h
+    cell = torch.floor(grid)
+    keys, inverse = torch.unique(_cell_key(cell), return_inverse=True)
+    sums = grid.new_zeros(len(keys), 10).index_add_(0, inverse, _moments(grid - cell - 0.5))
+    point = at / h - 0.5
+    base = torch.floor(point)
+    frac = point - base
+    corners, upper = _CORNERS.to(point.device), _UPPER.to(point.device)
+    key = _cell_key((base + corners[:, None]).reshape(-1, 3))
+    pos = torch.searchsorted(keys, key).clamp_max(len(keys) - 1)
+    weight = torch.where(corners[:, None] > 0, frac, 1 - frac).prod(dim=2)  # (8,M) trilinear
+    weight = weight * (keys[pos] == key).reshape(weight.shape)
+    weighted = weight[..., None] * sums[pos].reshape(8, -1, 10)  # about each cell's centre
+    # shift each corner cell's moments to the base cell's centre (by its 0/1 corner offset)...
+    acc = weighted.sum(dim=0)
+    corner_count = weighted[..., 0].T  # (M,8)
+    cross = torch.einsum('cmi,cj->mij', weighted[..., 1:4], corners)
+    acc[:, 4:] += _upper(cross + cross.transpose(1, 2), upper)
+    acc[:, 4:] += corner_count @ _upper(corners[:, :, None] * corners[:, None, :], upper)
+    acc[:, 1:4] += corner_count @ corners
+    # ... then all of them to the point, at -frac from that centre
+    n, first, shift = acc[:, :1], acc[:, 1:4], -frac
+    cross = first[:, :, None] * shift[:, None, :]
+    acc[:, 4:] += _upper(cross + cross.transpose(1, 2), upper)
+    acc[:, 4:] += n * _upper(shift[:, :, None] * shift[:, None, :], upper)
+    acc[:, 1:4] += n * shift
+    count = acc[:, 0].clamp_min(1e-6)
+    mean = acc[:, 1:4] / count[:, None]  # the neighbourhood mean relative to the point
+    cov = acc[:, 4:] / count[:, None] - _upper(mean[:, :, None] * mean[:, None, :], upper)
+    xx, xy, xz, yy, yz, zz = cov.unbind(1)
+    xx, yy, zz = xx.clamp_min(0), yy.clamp_min(0), zz.clamp_min(0)
+    eig = _symmetric_eigenvalues(xx, xy, xz, yy, yz, zz).clamp_min(0)
+    trace = (xx + yy + zz).clamp_min(1e-9)
+    half_gap_xy = torch.sqrt(((xx - yy) / 2).square() + xy.square())
+    return torch.stack(
+        [
+            count.log1p(),
+            12 * trace,  # ~1 for points spread uniformly
+            zz / trace,
+            2 * half_gap_xy / trace,
+            torch.sqrt(xz.square() + yz.square()) / trace,
+            eig[:, 0] / trace,
+            eig[:, 1] / trace,
+            eig[:, 2] / trace,
+            -mean[:, 2],  # the point's height above the neighbourhood mean
+            mean[:, :2].norm(dim=1),
+        ],
+        dim=1,
+    )
+
+
+def _upper(matrix: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """Return the six ``_PAIRS`` entries (M,6) of symmetric (M,3,3) matrices."""
+    return matrix.flatten(1).index_select(1, upper)
+
+
+def _symmetric_eigenvalues(xx, xy, xz, yy, yz, zz) -> torch.Tensor:
+    """Ascending eigenvalues (V,3) of symmetric 3x3 matrices, closed form (Smith 1961)."""
+    q = (xx + yy + zz) / 3
+    off = xy.square() + xz.square() + yz.square()
+    p = torch.sqrt(((xx - q).square() + (yy - q).square() + (zz - q).square() + 2 * off) / 6)
+    p = p.clamp_min(1e-12)
+    a, d, f = (xx - q) / p, (yy - q) / p, (zz - q) / p
+    b, c, e = xy / p, xz / p, yz / p
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    phi = torch.acos((det / 2).clamp(-1, 1)) / 3
+    largest = q + 2 * p * torch.cos(phi)
+    smallest = q + 2 * p * torch.cos(phi + 2 * math.pi / 3)
+    return torch.stack([smallest, 3 * q - largest - smallest, largest], dim=1)
+
+
+class SkdFastNet(nn.Module):
+    """Standardised shape features -> MLP -> SKD's keypoint logit."""
+
+    def __init__(self, config: FastConfig | None = None) -> None:
+        super().__init__()
+        self.config = c = config or FastConfig()
+        self.register_buffer('feature_mean', torch.zeros(c.feature_dim))
+        self.register_buffer('feature_std', torch.ones(c.feature_dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(c.feature_dim, c.hidden),
+            nn.ReLU(),
+            nn.Linear(c.hidden, c.hidden),
+            nn.ReLU(),
+            nn.Linear(c.hidden, 1),
+        )
+        self.metadata: dict = {}
+
+    def fit_standardisation(self, features: torch.Tensor) -> None:
+        """Set the input standardisation from training features (M, F)."""
+        self.feature_mean.copy_(features.mean(dim=0))
+        self.feature_std.copy_(features.std(dim=0).clamp_min(1e-6))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """Logits (M,) of feature rows (M, F)."""
+        return self.mlp((features - self.feature_mean) / self.feature_std).squeeze(-1)
+
+    def score(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits (M,) of the points ``rows`` of ``cloud`` (N,3) (None: every point)."""
+        return self(shape_features(cloud, self.config.scales, rows))
+
+    # -- weights ----------------------------------------------------------------------------
+    def save(self, path: str | Path, skd_sha256: str, featnet_sha256: str, **metadata) -> None:
+        """Write config, state dict, the teacher's and 3DFeat-Net's SHA-256 and ``metadata``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        blob = {
+            'config': asdict(self.config),
+            'state_dict': {k: v.detach().float().cpu() for k, v in self.state_dict().items()},
+            'skd_sha256': skd_sha256,
+            'featnet_sha256': featnet_sha256,
+            'metadata': metadata,
+        }
+        torch.save(blob, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path = DEFAULT_FAST_WEIGHTS,
+        featnet_path: str | Path | None = None,
+        device: str = 'cpu',
+    ) -> SkdFastNet:
+        """Load ``path``; warn when ``featnet_path`` is not the 3DFeat-Net of its teacher.
+
+        The student's score does not use the 3DFeat-Net, but it learnt which points suit that
+        network's descriptors: another one still runs, with a warning.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise WeightsError(f'{path}: skd_fast weights file not found')
+        check_weights_file(path)
+        try:
+            blob = torch.load(path, map_location='cpu', weights_only=True)
+            names = {f.name for f in fields(FastConfig)}
+            raw = {k: tuple(v) if isinstance(v, list) else v for k, v in blob['config'].items()}
+            model = cls(FastConfig(**{k: v for k, v in raw.items() if k in names}))
+            model.load_state_dict(blob['state_dict'])
+            shas = {k: str(blob[k]) for k in ('skd_sha256', 'featnet_sha256')}
+        except Exception as exc:  # unpickling/shape/key problems all mean a bad file
+            raise WeightsError(f'{path}: not a valid skd_fast weights file ({exc})') from exc
+        model.metadata = {**blob.get('metadata', {}), **shas}
+        if featnet_path is not None and file_sha256(featnet_path) != shas['featnet_sha256']:
+            warnings.warn(
+                f'{path}: distilled for the 3DFeat-Net with sha256 '
+                f'{shas["featnet_sha256"][:16]}..., not {featnet_path}; its keypoints may '
+                'suit that network less (skd_train fast distils a new student)',
+                stacklevel=2,
+            )
+        return model.to(device).eval()

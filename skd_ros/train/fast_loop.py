@@ -1,0 +1,138 @@
+"""skd_fast distillation (``skd_train fast``): the student learns SKD's likelihood.
+
+Loss: binary cross-entropy of the student's logit against the teacher's likelihood (soft
+targets) over random batches of the cached candidates of the training pairs, plus
+``label_weight`` times SKD's own loss on its correspondence labels (``skd_loop``: balanced
+cross-entropy, descriptor nearest neighbour within 1 m), which the student may learn beyond
+the teacher. The model kept is
+the one with the best validation matching score of its own top-K on the held-out cached pairs,
+the measure by which SKD itself was chosen (``skd_loop.topk_matching_score``; the teacher's
+score on the same pairs is logged beside it). kitti00 is never read.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from tqdm import tqdm
+
+from skd_ros.nn.skd import file_sha256
+from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
+from skd_ros.train.checkpoint import restore_training, save_training
+from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
+from skd_ros.train.skd_data import load_cache
+from skd_ros.train.skd_loop import (
+    _ratio,
+    balanced_bce,
+    correspondence_labels,
+    topk_matching_score,
+)
+
+
+@dataclass(frozen=True)
+class FastTrainConfig:
+    """One distillation run."""
+
+    out: str = 'runs/skd_fast'
+    data: FastDataConfig = field(default_factory=FastDataConfig)
+    student: FastConfig = field(default_factory=FastConfig)
+    lr: float = 1e-3
+    batch: int = 8192  # candidates per step
+    label_weight: float = 0.0
+    max_steps: int = 3000
+    max_minutes: float = 15.0
+    val_every: int = 100
+    val_k: int = 256
+    seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.label_weight < 0:
+            raise ValueError(f'FastTrainConfig.label_weight must be >= 0: {self.label_weight}')
+        if self.lr <= 0 or min(self.batch, self.max_steps, self.val_every, self.val_k) < 1:
+            raise ValueError(f'FastTrainConfig: lr, batch, steps and val_k must be > 0: {self}')
+
+
+def _stack(pairs: list[dict], key: str) -> torch.Tensor:
+    return torch.cat([p[side][key] for p in pairs for side in ('target', 'source')])
+
+
+def _val_score(pairs: list[dict], scorer, k: int) -> float:
+    """Return the matching score of each cloud's top ``k`` by ``scorer(cloud)``."""
+    counts = [topk_matching_score(p, scorer(p['target']), scorer(p['source']), k) for p in pairs]
+    return _ratio(counts)
+
+
+def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
+    """Distil per ``cfg``; write ``<out>/skd_fast.pt`` (best on validation); return ``out``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train, val = load_cache(fast_cache_dir(cfg.data))
+    for pair in train + val:  # the student's input, from each cached cloud
+        for side in ('target', 'source'):
+            cloud = pair[side]
+            cloud['features'] = shape_features(
+                cloud['cloud'], cfg.student.scales, cloud['candidates']
+            )
+    features, target = _stack(train, 'features'), torch.sigmoid(_stack(train, 'teacher'))
+    labels = torch.cat([torch.cat(correspondence_labels(p)) for p in train])
+    net = SkdFastNet(cfg.student)
+    net.fit_standardisation(features)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    step, best = 0, -1.0
+    ckpt_path = out / 'checkpoint.pt'
+    if resume and ckpt_path.is_file():
+        step, best = restore_training(ckpt_path, {'net': net}, opt, generator)
+    shas = {
+        'skd_sha256': file_sha256(cfg.data.skd_weights),
+        'featnet_sha256': file_sha256(cfg.data.pairs.featnet_weights),
+    }
+    info = {
+        'train_pairs': len(train),
+        'val_pairs': len(val),
+        'train_candidates': len(features),
+        'teacher_val_ms': _val_score(val, lambda c: c['teacher'], cfg.val_k),
+    }
+    (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
+    log = (out / 'log.jsonl').open('a')
+    log.write(json.dumps(info) + '\n')
+    start = time.monotonic()
+    bar = tqdm(total=cfg.max_steps, initial=step, desc='skd_fast')
+    while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
+        rows = torch.randint(len(features), (cfg.batch,), generator=generator)
+        net.train()
+        logits = net(features[rows])
+        loss = F.binary_cross_entropy_with_logits(logits, target[rows])
+        if cfg.label_weight > 0:
+            loss = loss + cfg.label_weight * balanced_bce(logits, labels[rows])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update()
+        record = {'step': step, 'loss': float(loss), 'minutes': (time.monotonic() - start) / 60}
+        if step % cfg.val_every == 0 or step == cfg.max_steps:
+            net.eval()
+            with torch.no_grad():
+                record['val_ms'] = _val_score(val, lambda c: net(c['features']), cfg.val_k)
+            if record['val_ms'] > best:
+                best = record['val_ms']
+                net.save(out / 'skd_fast.pt', **shas, step=step, val_ms=best, **info)
+            save_training(ckpt_path, {'net': net}, opt, generator, step, best)
+            bar.set_postfix(
+                val_ms=f'{record["val_ms"]:.3f}', teacher=f'{info["teacher_val_ms"]:.3f}'
+            )
+        log.write(json.dumps(record) + '\n')
+        log.flush()
+    bar.close()
+    if not (out / 'skd_fast.pt').is_file():
+        net.save(out / 'skd_fast.pt', **shas, step=step, val_ms=best, **info)
+    return out

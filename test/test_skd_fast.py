@@ -1,0 +1,133 @@
+"""skd_fast: the student's shape features, weights files, detector and distillation loop."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from skd_ros.detectors import make_detector
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
+from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, file_sha256
+from skd_ros.nn.skd_fast import (
+    DEFAULT_FAST_WEIGHTS,
+    FastConfig,
+    SkdFastNet,
+    _symmetric_eigenvalues,
+    shape_features,
+)
+from skd_ros.pipeline import Pipeline, PipelineConfig
+
+
+def _scene(n: int = 4000, seed: int = 0) -> torch.Tensor:
+    """Return a ground plane, a wall and a pole: shapes whose features must differ."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-15, 15, (n // 2, 2)), rng.normal(-1.7, 0.02, n // 2)]
+    wall = np.c_[rng.uniform(-10, 10, n // 4), np.full(n // 4, 8.0), rng.uniform(-1.7, 2, n // 4)]
+    angle = rng.uniform(0, 2 * np.pi, n // 4)
+    pole = np.c_[4 + 0.1 * np.cos(angle), 2 + 0.1 * np.sin(angle), rng.uniform(-1.7, 3, n // 4)]
+    return torch.from_numpy(np.vstack([ground, wall, pole])).float()
+
+
+def test_closed_form_eigenvalues_match_eigvalsh():
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(200, 3, 3, generator=gen, dtype=torch.float64)
+    cov = a @ a.transpose(1, 2)
+    entries = [cov[:, i, j] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    torch.testing.assert_close(_symmetric_eigenvalues(*entries), torch.linalg.eigvalsh(cov))
+
+
+def test_shape_features_tell_ground_wall_and_pole_apart():
+    cloud = _scene()
+    scales = FastConfig().scales
+    features = shape_features(cloud, scales)
+    assert features.shape == (len(cloud), FastConfig().feature_dim)
+    assert torch.isfinite(features).all()
+    rows = torch.tensor([5, 2500, 3500])
+    torch.testing.assert_close(shape_features(cloud, scales, rows), features[rows])
+    # the vertical share of the 1 m neighbourhood spread (feature 2 of the second scale)
+    vertical = features[:, 2 + 10 + 2]
+    ground, wall, pole = vertical[:2000].median(), vertical[2000:3000].median(), vertical[3000:]
+    assert ground < 0.05 and wall > 0.2 and pole.median() > 0.5
+
+
+def test_shape_features_barely_change_under_a_yaw():
+    cloud = _scene(seed=1)
+    c, s = math.cos(0.7), math.sin(0.7)
+    rotated = cloud @ torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+    scales = FastConfig().scales
+    before, after = shape_features(cloud, scales), shape_features(rotated, scales)
+    torch.testing.assert_close(before[:, :2], after[:, :2])  # range and height: exact
+    # the cells move with the yaw; their statistics stay close on average
+    rel = (before - after).abs().mean(0) / before.std(0).clamp_min(1e-6)
+    assert float(rel.mean()) < 0.5
+
+
+def test_fast_weights_roundtrip_and_errors(tmp_path: Path):
+    featnet = tmp_path / 'featnet.pt'
+    FeatNet().save(featnet)
+    net = SkdFastNet(FastConfig(scales=(1.0, 2.0), hidden=16))
+    net.fit_standardisation(torch.randn(100, net.config.feature_dim))
+    path = tmp_path / 'skd_fast.pt'
+    net.save(path, 'teacher-sha', file_sha256(featnet), step=3)
+    loaded = SkdFastNet.load(path, featnet)
+    assert loaded.config == net.config and loaded.metadata['step'] == 3
+    torch.testing.assert_close(loaded.feature_std, net.feature_std)
+    with pytest.warns(UserWarning, match='distilled for the 3DFeat-Net'):
+        SkdFastNet.load(path, DEFAULT_WEIGHTS)
+    with pytest.raises(WeightsError, match='not found'):
+        SkdFastNet.load(tmp_path / 'missing.pt')
+    with pytest.raises(WeightsError, match='not a valid skd_fast'):
+        SkdFastNet.load(DEFAULT_SKD_WEIGHTS)  # an SKD file
+    config = PipelineConfig(detector='skd_fast', featnet_weights=str(featnet))
+    detector = make_detector('skd_fast', replace(config, skd_fast_weights=str(path)).validate())
+    assert detector.net.config == net.config
+    with pytest.raises(ValueError, match='FastConfig'):
+        FastConfig(scales=())
+
+
+def test_shipped_student_selects_k_keypoints_with_descriptors():
+    cloud = _scene(n=6000, seed=2).numpy()
+    pipeline = Pipeline(PipelineConfig(detector='skd_fast', voxel_size=0.0))
+    keypoints = pipeline.run(cloud, num_keypoints=64)
+    assert len(keypoints) == 64
+    assert np.all(np.diff(keypoints.score) <= 0) and np.all(keypoints.score > 0)
+    np.testing.assert_allclose(np.linalg.norm(keypoints.descriptor, axis=1), 1.0, atol=1e-5)
+    # the descriptors are the 3DFeat-Net's at those points, as every detector's
+    expected = pipeline.describe_at(cloud, keypoints.xyz)
+    np.testing.assert_allclose(keypoints.descriptor, expected, atol=2e-2)
+    assert DEFAULT_FAST_WEIGHTS.is_file()
+    assert SkdFastNet.load().metadata['skd_sha256'] == file_sha256(DEFAULT_SKD_WEIGHTS)
+
+
+def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
+    """``skd_train fast`` end to end on a tiny cache: logs, checkpoint, weights, resume."""
+    from conftest import shared_data
+
+    from skd_ros.tools.train import main as train_main
+    from skd_ros.train.checkpoint import load_checkpoint
+
+    root = shared_data('real_scans')
+    out = tmp_path / 'run'
+    args = ['fast', '--real-root', str(root), '--cache', str(tmp_path / 'cache'),
+            '--num-pairs', '10', '--num-candidates', '256', '--batch', '256', '--val-every', '2',
+            '--threads', '1', '--out', str(out), '--scales', '1', '2']  # fmt: skip
+    train_main([*args, '--max-steps', '4'])
+    rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
+    assert rows[0]['train_pairs'] == 8 and rows[0]['val_pairs'] == 2
+    assert 0.0 <= rows[0]['teacher_val_ms'] <= 1.0
+    assert [r['step'] for r in rows[1:]] == [1, 2, 3, 4]
+    assert all(0.0 <= r['val_ms'] <= 1.0 for r in rows[1:] if 'val_ms' in r)
+    assert load_checkpoint(out / 'checkpoint.pt')['step'] == 4
+    student = SkdFastNet.load(out / 'skd_fast.pt', DEFAULT_WEIGHTS)
+    assert student.config.scales == (1.0, 2.0)
+    assert student.metadata['skd_sha256'] == file_sha256(DEFAULT_SKD_WEIGHTS)
+    config = PipelineConfig(skd_fast_weights=str(out / 'skd_fast.pt'), voxel_size=0.0)
+    assert len(Pipeline(config).run(_scene(n=3000).numpy(), num_keypoints=32)) == 32
+    train_main([*args, '--max-steps', '6', '--resume'])
+    assert load_checkpoint(out / 'checkpoint.pt')['step'] == 6
