@@ -40,7 +40,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--scans', type=Path, default=ROOT / 'build' / 'gpu_scans')
     p.add_argument('--write-scans', type=Path, default=None, help='simulate 6 scans there, exit')
     p.add_argument('--device', default='cuda')
-    p.add_argument('--detectors', default='skd,featnet')
+    p.add_argument('--detectors', default='skd_fast,skd,featnet')
     p.add_argument('--precisions', default='fp32,bf16')
     p.add_argument('--repeats', type=int, default=20)
     p.add_argument('--json', type=Path, default=None)
