@@ -4,7 +4,9 @@ It scores every point of the preprocessed cloud (``max_points`` bounds the work;
 random candidate subset, ``num_candidates`` does not apply), from their local shape alone, and
 keeps the top K with a likelihood >= ``score_threshold``; the 3DFeat-Net then runs at those K
 only (orientation and descriptor, in the pipeline's describe stage). Scoring every point is
-what makes it repeatable: a random subset misses a salient structure in one scan of a pair.
+what makes it repeatable: a random subset misses a salient structure in one scan of a pair. The
+MLP's matrix products run in the pipeline's ``precision`` (bf16 where the hardware has it; the
+features stay fp32).
 """
 
 from __future__ import annotations
@@ -41,8 +43,9 @@ class SkdFastDetector(Detector):
         n = cloud.shape[0]
         if n == 0 or k <= 0:
             return empty_selection(cloud.device)
-        with torch.no_grad():
-            prob = torch.sigmoid(self.net.score(cloud))
+        lower = self.dtype != torch.float32  # the pipeline's precision: bf16 where native
+        with torch.no_grad(), torch.autocast(cloud.device.type, self.dtype, enabled=lower):
+            prob = torch.sigmoid(self.net.score(cloud).float())
         keep = torch.argsort(prob, descending=True, stable=True)
         keep = keep[prob[keep] >= self.config.score_threshold][:k]
         return Selection(keep, prob[keep].float())

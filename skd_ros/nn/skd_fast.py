@@ -67,6 +67,12 @@ def _cell_key(cell: torch.Tensor) -> torch.Tensor:
     return (q[:, 0] * _KEY_BASE + q[:, 1]) * _KEY_BASE + q[:, 2]
 
 
+def _corner_keys(corners: torch.Tensor) -> torch.Tensor:
+    """Key offsets (8,) of the 0/1 ``corners``: key(cell + corner) = key(cell) + offset."""
+    c = corners.long()
+    return (c[:, 0] * _KEY_BASE + c[:, 1]) * _KEY_BASE + c[:, 2]
+
+
 def _moments(x: torch.Tensor) -> torch.Tensor:
     """Rows [1, x, y, z, xx, xy, xz, yy, yz, zz] (N,10) of offsets ``x`` (N,3)."""
     a, b, c = x.unbind(1)
@@ -76,6 +82,7 @@ def _moments(x: torch.Tensor) -> torch.Tensor:
 
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # the six second moments
 _UPPER = torch.tensor([3 * i + j for i, j in _PAIRS])  # their places in a flat 3x3
+_LOWER = torch.tensor([3 * j + i for i, j in _PAIRS])  # the transposed places
 _CORNERS = torch.cartesian_prod(*[torch.tensor([0.0, 1.0])] * 3)  # (8,3) trilinear corners
 
 
@@ -93,23 +100,29 @@ def _local_shape(cloud: torch.Tensor, at: torch.Tensor, h: float) -> torch.Tenso
     point = at / h - 0.5
     base = torch.floor(point)
     frac = point - base
-    corners, upper = _CORNERS.to(point.device), _UPPER.to(point.device)
-    key = _cell_key((base + corners[:, None]).reshape(-1, 3))
+    corners = _CORNERS.to(point.device)
+    key = _cell_key(base)[None] + _corner_keys(corners)[:, None]  # (8,M): no carry between axes
     pos = torch.searchsorted(keys, key).clamp_max(len(keys) - 1)
-    weight = torch.where(corners[:, None] > 0, frac, 1 - frac).prod(dim=2)  # (8,M) trilinear
-    weight = weight * (keys[pos] == key).reshape(weight.shape)
-    weighted = weight[..., None] * sums[pos].reshape(8, -1, 10)  # about each cell's centre
-    # shift each corner cell's moments to the base cell's centre (by its 0/1 corner offset)...
-    acc = weighted.sum(dim=0)
-    corner_count = weighted[..., 0].T  # (M,8)
-    cross = torch.einsum('cmi,cj->mij', weighted[..., 1:4], corners)
-    acc[:, 4:] += _upper(cross + cross.transpose(1, 2), upper)
-    acc[:, 4:] += corner_count @ _upper(corners[:, :, None] * corners[:, None, :], upper)
-    acc[:, 1:4] += corner_count @ corners
+    w = torch.stack([1 - frac, frac], dim=0)  # (2,M,3): the trilinear factors per axis
+    weight = (w[:, None, None, :, 0] * w[None, :, None, :, 1] * w[None, None, :, :, 2]).reshape(
+        8, -1
+    )
+    weighted = (weight * (keys[pos] == key))[..., None] * sums[pos]  # (8,M,10), about each centre
+    # shift each corner cell's moments to the base cell's centre (by its 0/1 corner offset), as
+    # one matrix product over the corners: rows 1, cx, cy, cz of sum_c w_c [..] S_c ...
+    rows = torch.cat([torch.ones_like(corners[:, :1]), corners], dim=1).T  # (4,8)
+    by_row = (rows @ weighted.reshape(8, -1)).reshape(4, -1, 10)
+    acc = by_row[0].clone()
+    upper, lower = _UPPER.to(point.device), _LOWER.to(point.device)
+    cross = by_row[1:4, :, 1:4].permute(1, 2, 0).reshape(-1, 9)  # [m, 3i+j]: sum_c w S1_i c_j
+    acc[:, 4:] += cross.index_select(1, upper) + cross.index_select(1, lower)
+    pairs = _upper(corners[:, :, None] * corners[:, None, :], upper)  # (8,6): c_i c_j
+    acc[:, 4:] += weighted[..., 0].T @ pairs
+    acc[:, 1:4] += by_row[1:4, :, 0].T
     # ... then all of them to the point, at -frac from that centre
     n, first, shift = acc[:, :1], acc[:, 1:4], -frac
-    cross = first[:, :, None] * shift[:, None, :]
-    acc[:, 4:] += _upper(cross + cross.transpose(1, 2), upper)
+    cross = (first[:, :, None] * shift[:, None, :]).reshape(-1, 9)
+    acc[:, 4:] += cross.index_select(1, upper) + cross.index_select(1, lower)
     acc[:, 4:] += n * _upper(shift[:, :, None] * shift[:, None, :], upper)
     acc[:, 1:4] += n * shift
     count = acc[:, 0].clamp_min(1e-6)
