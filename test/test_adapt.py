@@ -91,7 +91,7 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     assert len(kp) == 32 and np.isfinite(kp.descriptor).all()
 
     report = (out / 'report.md').read_text()
-    for row in ('skd (shipped)', 'skd (adapted)', 'oriented FPFH'):
+    for row in ('skd (shipped)', 'skd (adapted)', 'skd_fast (shipped', 'oriented FPFH'):
         assert row in report, row
     assert 'KISS-ICP' in report and 'no ground truth' in report
     results = json.loads((out / 'results.json').read_text())

@@ -5,7 +5,8 @@
   scans (training part, held-out tail, dropped scans).
 - ``evaluate_weights``: the held-out pairs through ``skd_ros.evaluation.evaluate_pairs`` once
   with the shipped weights and once with the adapted ones (detectors ``skd`` and ``featnet``),
-  plus ISS keypoints with oriented FPFH + RANSAC as the classical row. The reference poses are
+  the shipped default detector ``skd_fast`` (whose student is not adapted), and ISS keypoints
+  with oriented FPFH + RANSAC as the classical row. The reference poses are
   the run's (KISS-ICP odometry, not ground truth, unless a poses file was given).
 - ``report_markdown``, ``model_card``: the two Markdown files; both name the poses' source.
 """
@@ -29,6 +30,7 @@ from skd_ros.registration import RansacConfig  # noqa: E402
 from skd_ros.train.adapt_data import KISS_ICP, Odometry, Recording, poses_name  # noqa: E402
 
 LEARNED = ('skd', 'featnet')
+DEFAULT = 'skd_fast'  # the shipped default detector (its student is not adapted): a shipped row
 CLASSICAL = 'iss+fpfh'
 
 
@@ -76,7 +78,7 @@ def evaluate_weights(
     base = EvaluationConfig(
         num_keypoints=(num_keypoints,), pipeline=pipeline, ransac=RansacConfig(seed=seed)
     )
-    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, CLASSICAL)))
+    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, DEFAULT, CLASSICAL)))
     adapted = evaluate_pairs(pairs, replace(
         base,
         methods=LEARNED,
@@ -87,6 +89,7 @@ def evaluate_weights(
     for method in LEARNED:
         rows[f'{method} (shipped)'] = shipped['detectors'][method][key]
         rows[f'{method} (adapted)'] = adapted['detectors'][method][key]
+    rows[f'{DEFAULT} (shipped, the default detector)'] = shipped['detectors'][DEFAULT][key]
     rows['ISS + oriented FPFH (classical)'] = shipped['detectors'][CLASSICAL][key]
     return rows
 
@@ -155,10 +158,10 @@ def model_card(summary: dict) -> str:
         f'- `featnet.pt` sha256 `{summary["featnet_sha256"]}`; `skd.pt` is trained for it',
         f'- Command: `{summary["command"]}`',
         '',
-        'Use: `skd_detector --ros-args -p featnet_weights:=DIR/featnet.pt '
-        '-p skd_weights:=DIR/skd.pt`, or `skd_replay ... --weights DIR/featnet.pt '
-        '--skd-weights DIR/skd.pt`. Before/after numbers: `report.md`. The poses used for '
-        'training and for the report (`trajectory.tum`) are '
+        'Use: `skd_detector --ros-args -p detector:=skd -p featnet_weights:=DIR/featnet.pt '
+        '-p skd_weights:=DIR/skd.pt`, or `skd_replay ... --detectors skd --weights '
+        'DIR/featnet.pt --skd-weights DIR/skd.pt`. Before/after numbers: `report.md`. The '
+        'poses used for training and for the report (`trajectory.tum`) are '
         + ('KISS-ICP odometry, not ground truth.' if summary['poses'] == KISS_ICP else
            f'those of `{summary["poses"]}` (`--poses`), not KISS-ICP odometry.'),
         '',
