@@ -97,13 +97,28 @@ class RosTester:
             if value or time.monotonic() >= deadline:
                 return value
 
-    def call(self, client: Any, request: Any, timeout: float = 30.0) -> Any:
-        """Call a service (waiting for it); fail the test on timeout."""
+    def call(
+        self, client: Any, request: Any, timeout: float = 30.0, resend_s: float | None = None
+    ) -> Any:
+        """Call a service (waiting for it); fail the test on timeout.
+
+        ``resend_s``, for idempotent requests only: send again when no answer came in that time.
+        A service's first answers to a fresh client can be lost while DDS discovery has not yet
+        matched the response reader (seen once on a loaded 2-core CI machine: a get_state call
+        of a just-started node never answered).
+        """
         assert client.wait_for_service(timeout_sec=timeout), f'no service {client.srv_name}'
-        future = client.call_async(request)
-        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
-        assert future.done(), f'service {client.srv_name} did not answer in {timeout} s'
-        return future.result()
+        deadline = time.monotonic() + timeout
+        while True:
+            future = client.call_async(request)
+            wait = timeout if resend_s is None else min(resend_s, deadline - time.monotonic())
+            self.executor.spin_until_future_complete(future, timeout_sec=max(wait, 0.0))
+            if future.done():
+                return future.result()
+            client.remove_pending_request(future)
+            assert time.monotonic() < deadline, (
+                f'service {client.srv_name} did not answer in {timeout} s'
+            )
 
     def set_parameters(self, target: str, **values: Any) -> list[Any]:
         """Set parameters of ``target`` through its ``set_parameters`` service."""
@@ -166,7 +181,8 @@ class LifecycleClient:
 
     def state(self) -> str:
         """Return the target's current state label ('unconfigured', 'inactive', 'active', ...)."""
-        return self._tester.call(self._get, GetState.Request()).current_state.label
+        answer = self._tester.call(self._get, GetState.Request(), resend_s=5.0)
+        return answer.current_state.label
 
     def change(self, transition: str, timeout: float = 60.0) -> bool:
         """Trigger ``transition`` (a TRANSITIONS key); return whether it succeeded."""

@@ -39,7 +39,7 @@ class SkdFastDetector(Detector):
             self.net = SkdFastNet.load(weights, featnet, device=config.device)
 
     def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:
-        """Top ``k`` candidates by the student's likelihood (>= ``score_threshold``)."""
+        """Top ``k`` points by the student's likelihood (>= ``score_threshold``)."""
         n = cloud.shape[0]
         if n == 0 or k <= 0:
             return empty_selection(cloud.device)
