@@ -5,8 +5,9 @@ targets) over random batches of the cached candidates of the training pairs, plu
 ``label_weight`` times SKD's own loss on its correspondence labels (``skd_loop``: balanced
 cross-entropy, descriptor nearest neighbour within 1 m), which the student may learn beyond
 the teacher. The model kept is the one with the best validation matching score of its own
-top-K on the held-out cached pairs, the measure by which SKD itself was chosen (``skd_loop.topk_matching_score``; the teacher's
-score on the same pairs is logged beside it). kitti00 is never read.
+top-K on the held-out cached pairs, the measure by which SKD itself was chosen
+(``skd_loop.topk_matching_score``; the teacher's score on the same pairs is logged beside it).
+kitti00 is never read.
 """
 
 from __future__ import annotations
