@@ -18,9 +18,9 @@ echo "== 2/3 skd_demo: skd_detector + skd_registration over DDS, first 4 scans"
 "$PY" -m skd_ros.nodes.demo "$BAG" --gt-topic /ground_truth/odom --scans 4 \
     --num-keypoints 256 --out "$OUT"
 
-echo "== 3/3 skd_replay: consecutive pairs, skd + featnet + random, K=256 -> $OUT/results"
+echo "== 3/3 skd_replay: consecutive pairs, skd_fast (the default) + skd + featnet + random, K=256 -> $OUT/results"
 "$PY" -m skd_ros.tools.replay "$BAG" --gt-topic /ground_truth/odom --pair-mode consecutive \
-    --detectors skd,featnet,random --reference none --num-keypoints 256 \
+    --detectors skd_fast,skd,featnet,random --reference none --num-keypoints 256 \
     --out "$OUT/results" --write-bag "$OUT/keypoints.mcap"
 
 echo
