@@ -4,9 +4,9 @@
 
 RECORDING: the KITTI-style folder the runs adapted on; TRUE_POSES: its KITTI poses file (e.g. the
 simulator's ``poses.txt``); RUN_DIR: ``skd_train adapt`` outputs. For each run's held-out pairs
-(the same pairs and seed-0 yaws as its report) prints the shipped row and every run's adapted
-row, scored against TRUE_POSES instead of the poses the run trained with. A bench script, for
-docs/RESULTS.md (issue 12: what the odometry costs).
+(the same pairs and seed-0 yaws as its report) prints the shipped rows (SKD and the default
+``skd_fast``) and every run's adapted row, scored against TRUE_POSES instead of the poses the
+run trained with. A bench script, for docs/RESULTS.md (issue 12: what the odometry costs).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.pipeline import PipelineConfig
 from skd_ros.train.adapt_data import Odometry, eval_pairs, read_recording
-from skd_ros.train.adapt_report import evaluate_weights, results_table
+from skd_ros.train.adapt_report import DEFAULT, evaluate_weights, results_table
 
 
 def main(argv: list[str]) -> int:
@@ -44,6 +44,10 @@ def main(argv: list[str]) -> int:
                 pairs_yawed, run / 'featnet.pt', run / 'skd.pt', PipelineConfig(), 512, 0
             )
             rows.setdefault('skd (shipped)', got['skd (shipped)'])
+            rows.setdefault(
+                'skd_fast (shipped, the default)',
+                got[f'{DEFAULT} (shipped, the default detector)'],
+            )
             rows[f'skd (adapted: {run.name})'] = got['skd (adapted)']
         print(f'held-out pairs of {held_out.name}, against {poses}:\n')
         print(results_table(rows) + '\n')
