@@ -26,12 +26,7 @@ from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
 from skd_ros.train.skd_data import load_cache
-from skd_ros.train.skd_loop import (
-    _ratio,
-    balanced_bce,
-    correspondence_labels,
-    topk_matching_score,
-)
+from skd_ros.train.skd_loop import balanced_bce, correspondence_labels, matching_score
 
 
 @dataclass(frozen=True)
@@ -60,12 +55,6 @@ class FastTrainConfig:
 
 def _stack(pairs: list[dict], key: str) -> torch.Tensor:
     return torch.cat([p[side][key] for p in pairs for side in ('target', 'source')])
-
-
-def _val_score(pairs: list[dict], scorer, k: int) -> float:
-    """Return the matching score of each cloud's top ``k`` by ``scorer(cloud)``."""
-    counts = [topk_matching_score(p, scorer(p['target']), scorer(p['source']), k) for p in pairs]
-    return _ratio(counts)
 
 
 def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
@@ -99,7 +88,7 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         'train_pairs': len(train),
         'val_pairs': len(val),
         'train_candidates': len(features),
-        'teacher_val_ms': _val_score(val, lambda c: c['teacher'], cfg.val_k),
+        'teacher_val_ms': matching_score(val, lambda c: c['teacher'], cfg.val_k),
     }
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
     log = (out / 'log.jsonl').open('a')
@@ -122,7 +111,7 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         if step % cfg.val_every == 0 or step == cfg.max_steps:
             net.eval()
             with torch.no_grad():
-                record['val_ms'] = _val_score(val, lambda c: net(c['features']), cfg.val_k)
+                record['val_ms'] = matching_score(val, lambda c: net(c['features']), cfg.val_k)
             if record['val_ms'] > best:
                 best = record['val_ms']
                 net.save(out / 'skd_fast.pt', **shas, step=step, val_ms=best, **info)

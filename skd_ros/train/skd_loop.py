@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -105,19 +106,16 @@ def topk_matching_score(
     return int(((error < radius_m) & overlap).sum()), int(overlap.sum())
 
 
-def _ratio(counts: list[tuple[int, int]]) -> float:
+def matching_score(pairs: list[dict], scorer: Callable[[dict], torch.Tensor], k: int) -> float:
+    """Pooled ``topk_matching_score`` of each cloud's top ``k`` by ``scorer(cloud)``."""
+    counts = [topk_matching_score(p, scorer(p['target']), scorer(p['source']), k) for p in pairs]
     return sum(c for c, _ in counts) / max(1, sum(a for _, a in counts))
 
 
 def choose_layer(val: list[dict], k: int) -> dict[int, float]:
     """Return the validation matching score of the untrained s_i per layer."""
     return {
-        layer: _ratio(
-            [
-                topk_matching_score(p, p['target']['score'][n], p['source']['score'][n], k)
-                for p in val
-            ]
-        )
+        layer: matching_score(val, lambda cloud, n=n: cloud['score'][n], k)
         for n, layer in enumerate(LAYERS)
     }
 
@@ -209,16 +207,9 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         if step % cfg.val_every == 0 or step == cfg.max_steps:
             net.eval()
             with torch.no_grad():
-                counts = [
-                    topk_matching_score(
-                        p,
-                        _logits(net, p['target'], layer),
-                        _logits(net, p['source'], layer),
-                        cfg.val_k,
-                    )
-                    for p in val
-                ]
-            record['val_ms'] = _ratio(counts)
+                record['val_ms'] = matching_score(
+                    val, lambda cloud: _logits(net, cloud, layer), cfg.val_k
+                )
             if record['val_ms'] > best:
                 best = record['val_ms']
                 net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
