@@ -70,6 +70,17 @@ def check_weights_file(path: str | Path) -> None:
         raise WeightsError(f'{path}: corrupt weights file (record {bad} fails its CRC check)')
 
 
+def config_from_dict(cls: type, values: dict, **extra):
+    """Rebuild the config dataclass ``cls`` stored in a weights file (``asdict``).
+
+    Lists become tuples again (``torch.save`` keeps tuples as lists); keys ``cls`` does not
+    have are ignored (files from other versions); ``extra`` fields are passed as they are.
+    """
+    names = {f.name for f in fields(cls)}
+    kept = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in names}
+    return cls(**kept, **extra)
+
+
 @dataclass(frozen=True)
 class FeatNetConfig:
     """Architecture of 3DFeat-Net (METHOD.md); defaults are the paper's."""
@@ -336,13 +347,7 @@ class FeatNet(nn.Module):
         check_weights_file(path)
         try:
             blob = torch.load(path, map_location='cpu', weights_only=True)
-            names = {f.name for f in fields(FeatNetConfig)}
-            cfg = {
-                k: tuple(v) if isinstance(v, list) else v
-                for k, v in blob['config'].items()
-                if k in names
-            }
-            model = cls(FeatNetConfig(**cfg))
+            model = cls(config_from_dict(FeatNetConfig, blob['config']))
             model.load_state_dict(blob['state_dict'])
         except Exception as exc:  # any unpickling/shape/key problem is a bad weights file
             raise WeightsError(f'{path}: not a valid FeatNet weights file ({exc})') from exc

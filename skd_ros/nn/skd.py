@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import warnings
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from skd_ros.nn.featnet import WeightsError, check_weights_file
+from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
 from skd_ros.nn.saliency import check_layers
 from skd_ros.nn.xconv import ContextConfig, ContextNet
 
@@ -164,8 +164,7 @@ class SkdNet(nn.Module):
                     for k, v in raw.pop('context').items()
                 }
             )
-            names = {f.name for f in fields(SkdConfig)}
-            model = cls(SkdConfig(context=context, **{k: v for k, v in raw.items() if k in names}))
+            model = cls(config_from_dict(SkdConfig, raw, context=context))
             model.load_state_dict(blob['state_dict'])
             expected = str(blob['featnet_sha256'])
         except Exception as exc:  # unpickling/shape/key problems all mean a bad file

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from skd_ros.nn.featnet import WeightsError, check_weights_file
+from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
 from skd_ros.nn.skd import file_sha256
 
 DEFAULT_FAST_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'skd_fast.pt'
@@ -232,9 +232,7 @@ class SkdFastNet(nn.Module):
         check_weights_file(path)
         try:
             blob = torch.load(path, map_location='cpu', weights_only=True)
-            names = {f.name for f in fields(FastConfig)}
-            raw = {k: tuple(v) if isinstance(v, list) else v for k, v in blob['config'].items()}
-            model = cls(FastConfig(**{k: v for k, v in raw.items() if k in names}))
+            model = cls(config_from_dict(FastConfig, blob['config']))
             model.load_state_dict(blob['state_dict'])
             shas = {k: str(blob[k]) for k in ('skd_sha256', 'featnet_sha256')}
         except Exception as exc:  # unpickling/shape/key problems all mean a bad file
