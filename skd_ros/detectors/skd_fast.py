@@ -48,4 +48,4 @@ class SkdFastDetector(Detector):
             prob = torch.sigmoid(self.net.score(cloud).float())
         keep = torch.argsort(prob, descending=True, stable=True)
         keep = keep[prob[keep] >= self.config.score_threshold][:k]
-        return Selection(keep, prob[keep].float())
+        return Selection(keep, prob[keep])

@@ -153,9 +153,7 @@ class OdometryChain:
 
     def _judge(self, result: RegistrationResult) -> tuple[bool, str]:
         config = self.config
-        distinct = result.distinct_inliers
-        if distinct is None:  # a result not made by ``register``: every inlier counts
-            distinct = result.num_inliers
+        distinct = result.distinct_inliers  # set by ``register``, which made every result here
         if not result.success or distinct < config.min_inliers:
             return False, f'{distinct} distinct inliers < min_inliers {config.min_inliers}'
         if result.inlier_ratio < config.min_inlier_ratio:

@@ -71,7 +71,8 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
                 cloud['cloud'], cfg.student.scales, cloud['candidates']
             )
     features, target = _stack(train, 'features'), torch.sigmoid(_stack(train, 'teacher'))
-    labels = torch.cat([torch.cat(correspondence_labels(p)) for p in train])
+    if cfg.label_weight > 0:  # SKD's labels: a descriptor similarity matrix per pair
+        labels = torch.cat([torch.cat(correspondence_labels(p)) for p in train])
     net = SkdFastNet(cfg.student)
     net.fit_standardisation(features)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
