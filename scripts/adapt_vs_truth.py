@@ -4,9 +4,10 @@
 
 RECORDING: the KITTI-style folder the runs adapted on; TRUE_POSES: its KITTI poses file (e.g. the
 simulator's ``poses.txt``); RUN_DIR: ``skd_train adapt`` outputs. For each run's held-out pairs
-(the same pairs and seed-0 yaws as its report) prints the shipped rows (SKD and the default
-``skd_fast``) and every run's adapted row, scored against TRUE_POSES instead of the poses the
-run trained with. A bench script, for docs/RESULTS.md (issue 12: what the odometry costs).
+(the same pairs and seed-0 yaws as its report) prints the shipped rows (the default
+``skd_fast`` and SKD) and every run's adapted rows, scored against TRUE_POSES instead of the
+transforms the run trained with. A bench script, for docs/RESULTS.md (issue 12: what the
+odometry costs).
 """
 
 from __future__ import annotations
@@ -15,12 +16,12 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.pipeline import PipelineConfig
-from skd_ros.train.adapt_data import Odometry, eval_pairs, read_recording
-from skd_ros.train.adapt_report import DEFAULT, evaluate_weights, results_table
+from skd_ros.train.adapt_data import eval_pairs, read_recording, relative_pose
+from skd_ros.train.adapt_report import evaluate_weights, results_table
+
+DETECTORS = ('skd_fast', 'skd')
 
 
 def main(argv: list[str]) -> int:
@@ -31,24 +32,17 @@ def main(argv: list[str]) -> int:
     recording, poses, runs = argv[0], argv[1], [Path(r) for r in argv[2:]]
     rec = read_recording(recording, None, 100_000)
     truth = read_kitti_poses(poses)
-    truth = np.linalg.inv(truth[0]) @ truth
-    n = len(truth)
-    odometry = Odometry(truth, np.ones(n), np.ones(n, bool), np.zeros(n, int), poses)
     for held_out in runs:
         result = json.loads((held_out / 'results.json').read_text())
         pairs = [(p['i'], p['j']) for p in result['rows']['skd (adapted)']['per_pair']]
-        pairs_yawed = eval_pairs(rec, odometry, pairs, 0)
+        pairs_yawed = eval_pairs(rec, {(i, j): relative_pose(truth, i, j) for i, j in pairs}, 0)
         rows = {}
         for run in runs:
-            got = evaluate_weights(
-                pairs_yawed, run / 'featnet.pt', run / 'skd.pt', PipelineConfig(), 512, 0
-            )
-            rows.setdefault('skd (shipped)', got['skd (shipped)'])
-            rows.setdefault(
-                'skd_fast (shipped, the default)',
-                got[f'{DEFAULT} (shipped, the default detector)'],
-            )
-            rows[f'skd (adapted: {run.name})'] = got['skd (adapted)']
+            got = evaluate_weights(pairs_yawed, run, PipelineConfig(), 512, 0)
+            for name in DETECTORS:
+                rows.setdefault(f'{name} (shipped)', got[f'{name} (shipped)'])
+            for name in DETECTORS:
+                rows[f'{name} (adapted: {run.name})'] = got[f'{name} (adapted)']
         print(f'held-out pairs of {held_out.name}, against {poses}:\n')
         print(results_table(rows) + '\n')
     return 0

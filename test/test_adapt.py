@@ -11,18 +11,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from skd_ros.cloud import points_from_xyz
 from skd_ros.datasets import BagWriter, open_dataset
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS
+from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
 from skd_ros.train import adapt, adapt_data
+from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
 
 TINY = ['--max-minutes', '1', '--pair-distance', '0.3', '10', '--max-eval-pairs', '2',
-        '--featnet-steps', '2', '--context-steps', '5', '--skd-steps', '5',
+        '--featnet-steps', '2', '--skd-steps', '5', '--fast-steps', '5',
         '--num-candidates', '256', '--num-keypoints', '64', '--support-points', '2048',
         '--sample-points', '1024', '--num-clusters', '128',
         '--checkpoint-minutes', '0.01']  # fmt: skip
@@ -70,7 +73,8 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     assert 'interrupted' in message and '--resume' in message
     assert not out.exists(), 'an interrupted run never looks complete'
     state = json.loads((partial / 'state.json').read_text())
-    assert state['done'] == ['featnet', 'skd_cache', 'context']
+    assert state['done'] == ['featnet', 'skd_cache']
+    assert state['featnet_choice']['kept'] in ('shipped', 'fine-tuned')
     assert (partial / 'featnet' / 'checkpoint.pt').is_file()
     assert 'exists' in _adapt_fails([walk, '--out', str(out), *TINY])  # neither flag
 
@@ -82,17 +86,23 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     steps = [json.loads(line) for line in (out / 'featnet' / 'log.jsonl').read_text().splitlines()]
     assert [row['step'] for row in steps] == [1, 2], 'the finished stage is not run again'
 
-    # the weights load in the pipeline, SKD trained for this 3DFeat-Net
-    pipe = Pipeline(PipelineConfig(detector='skd', num_candidates=256,
-                                   featnet_weights=str(out / 'featnet.pt'),
-                                   skd_weights=str(out / 'skd.pt')))  # fmt: skip
-    with open_dataset(walk) as dataset:
-        kp = pipe.run(dataset[0].points, 32)
-    assert len(kp) == 32 and np.isfinite(kp.descriptor).all()
+    # the weights load in the pipeline: SKD trained for this 3DFeat-Net, the student from SKD
+    weights = {
+        f'{name}_weights': str(out / f'{name}.pt') for name in ('featnet', 'skd', 'skd_fast')
+    }
+    for detector in ('skd', 'skd_fast'):
+        pipe = Pipeline(PipelineConfig(detector=detector, num_candidates=256, **weights))
+        with open_dataset(walk) as dataset:
+            kp = pipe.run(dataset[0].points, 32)
+        assert len(kp) == 32 and np.isfinite(kp.descriptor).all()
+    fast = [json.loads(line) for line in (out / 'fast' / 'log.jsonl').read_text().splitlines()]
+    assert [row['step'] for row in fast if 'val_ms' in row][0] == 0, 'the shipped start scored'
 
     report = (out / 'report.md').read_text()
-    for row in ('skd (shipped)', 'skd (adapted)', 'skd_fast (shipped', 'oriented FPFH'):
-        assert row in report, row
+    for detector in ('skd_fast', 'skd', 'featnet'):
+        for weights in ('shipped', 'adapted'):
+            assert f'| {detector} ({weights}) |' in report
+    assert 'oriented FPFH' in report and 'refined by ICP' in report
     assert 'KISS-ICP' in report and 'no ground truth' in report
     results = json.loads((out / 'results.json').read_text())
     assert results['held_out']['pairs'] == 2 and results['train_pairs'] >= adapt.MIN_SKD_PAIRS
@@ -197,7 +207,7 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
     poses_file = tmp_path / 'poses.txt'
     truth = _write_poses(walk, poses_file)
     out = tmp_path / 'adapted'
-    args = [walk, '--poses', str(poses_file), '--out', str(out), *TINY]
+    args = [walk, '--poses', str(poses_file), '--no-refine', '--out', str(out), *TINY]
 
     def no_kiss_icp(*args, **kwargs):
         raise AssertionError('KISS-ICP runs although --poses was given')
@@ -206,11 +216,14 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     def shipped(config, work, data, state):
-        for run, weights in (('featnet', DEFAULT_WEIGHTS), ('skd', DEFAULT_SKD_WEIGHTS)):
+        for run, weights in (('featnet', DEFAULT_WEIGHTS), ('skd', DEFAULT_SKD_WEIGHTS),
+                             ('fast', DEFAULT_FAST_WEIGHTS)):  # fmt: skip
             (work / run).mkdir()
             shutil.copyfile(weights, work / run / weights.name)
         (work / 'featnet' / 'log.jsonl').write_text('')
-        return work / 'featnet' / 'featnet.pt', 0
+        shutil.copyfile(DEFAULT_WEIGHTS, work / 'featnet.pt')
+        state['featnet_choice'] = {'kept': 'shipped'}
+        return 0
 
     monkeypatch.setattr(adapt_data, 'kiss_icp_poses', no_kiss_icp)
     monkeypatch.setattr(adapt, '_train', interrupt)
@@ -218,7 +231,7 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
     partial = tmp_path / 'adapted.partial'
     with np.load(partial / 'odometry.npz') as saved:
         assert str(saved['source']) == str(poses_file)
-    message = _adapt_fails([walk, '--out', str(out), '--resume', *TINY])  # without --poses
+    message = _adapt_fails([walk, '--out', str(out), '--resume', '--no-refine', *TINY])
     assert f'started with the poses of {poses_file}, not the KISS-ICP poses' in message
     assert partial.is_dir() and not out.exists()
 
@@ -239,3 +252,54 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
     with np.load(out / 'odometry.npz') as saved:
         assert np.allclose(saved['poses'], relative)
         assert np.allclose(rows[:, 1:4], relative[saved['kept'], :3, 3], atol=1e-6)
+    # --no-refine: the held-out reference is the given poses' relative transform itself
+    with np.load(out / 'pairs.npz') as saved:
+        for (i, j), transform in zip(saved['tail_ij'], saved['tail_T'], strict=True):
+            assert np.allclose(transform, np.linalg.inv(relative[i]) @ relative[j])
+    assert 'refined by ICP' not in report
+
+
+def test_refine_pairs_undoes_odometry_drift(walk):
+    """Poses 3 deg and 0.2 m off over a pair's metres: ICP brings the transform back."""
+    recording = adapt_data.read_recording(walk, None, 1000)
+    with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
+        truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
+    drift = adapt_data.yaw_matrix(np.radians(3.0))
+    drift[:3, 3] = (0.2, -0.1, 0.0)
+    drifted = truth.copy()
+    drifted[20:] = truth[20:] @ drift  # every scan from 20 on: the drift between 10 and 30
+    n = len(truth)
+    odometry = adapt_data.Odometry(drifted, np.ones(n), np.ones(n, bool), np.zeros(n, int), 'x')
+    pairs = [(10, 30), (5, 25), (12, 22)]
+    refined = adapt_data.refine_pairs(recording, odometry, pairs, progress=False)
+    assert list(refined) == pairs
+    for i, j in pairs:
+        error = np.linalg.inv(np.linalg.inv(truth[i]) @ truth[j]) @ refined[(i, j)]
+        before = np.linalg.inv(np.linalg.inv(truth[i]) @ truth[j]) @ (
+            np.linalg.inv(drifted[i]) @ drifted[j]
+        )
+        angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
+        assert np.degrees(np.arccos((np.trace(before[:3, :3]) - 1) / 2)) > 2.9
+        assert angle < 0.5 and np.linalg.norm(error[:3, 3]) < 0.05, (i, j, angle)
+
+
+def test_skd_cache_rehearses_the_shipped_streams(walk, tmp_path):
+    """A share of the training files are simulated zoo pairs; validation files stay the walk's."""
+    recording = adapt_data.read_recording(walk, None, 1000)
+    with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
+        truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
+    n = len(truth)
+    odometry = adapt_data.Odometry(truth, np.ones(n), np.ones(n, bool), np.zeros(n, int), 'x')
+    pairs = adapt_data.pair_transforms(odometry, [(i, i + 8) for i in range(0, 30, 3)])
+    data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path),
+                         num_candidates=128, threads=1)  # fmt: skip
+    written = adapt_data.write_skd_cache(recording, pairs, data, 0.0, 10, rehearsal=0.5)
+    assert written == 10
+    train, val = load_cache(cache_dir(data))
+    origins = [p['origin'] for p in train]
+    assert any(o.startswith('rehearsal:') for o in origins), origins
+    assert any(o.startswith(walk) for o in origins), origins
+    assert len(val) == 2 and all(p['origin'].startswith(walk) for p in val)
+    for blob in train + val:  # the clouds the student's features need are kept
+        cloud = blob['source']
+        assert torch.equal(cloud['cloud'][cloud['candidates']], cloud['xyz'])

@@ -301,8 +301,20 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
     )
     ap.add_argument('--max-eval-pairs', type=int, default=d.max_eval_pairs)
     ap.add_argument('--featnet-steps', type=int, default=d.featnet_steps, help='step cap')
-    ap.add_argument('--context-steps', type=int, default=d.context_steps, help='step cap')
     ap.add_argument('--skd-steps', type=int, default=d.skd_steps, help='step cap')
+    ap.add_argument(
+        '--rehearsal',
+        type=float,
+        default=d.rehearsal,
+        help="share of training pairs from the shipped weights' simulated streams (forgetting)",
+    )
+    ap.add_argument('--fast-steps', type=int, default=d.fast_steps, help='step cap (skd_fast)')
+    ap.add_argument(
+        '--no-refine',
+        dest='refine',
+        action='store_false',
+        help="take the pairs' transforms from the poses as they are, no ICP (exact poses)",
+    )
     ap.add_argument('--num-candidates', type=int, default=d.num_candidates)
     ap.add_argument('--num-keypoints', type=int, default=d.num_keypoints, help='K of the report')
     _add_pair_args(ap, p)
@@ -327,8 +339,10 @@ def _run_adapt(args: argparse.Namespace) -> None:
         pair_distance_m=tuple(args.pair_distance),
         max_eval_pairs=args.max_eval_pairs,
         featnet_steps=args.featnet_steps,
-        context_steps=args.context_steps,
         skd_steps=args.skd_steps,
+        fast_steps=args.fast_steps,
+        rehearsal=args.rehearsal,
+        refine=args.refine,
         num_candidates=args.num_candidates,
         num_keypoints=args.num_keypoints,
         pair=pair,

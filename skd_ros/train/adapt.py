@@ -7,17 +7,20 @@
    continued with ``resume``), so a partial result never looks complete;
 2. data (``skd_ros.train.adapt_data``): scans, their poses (KISS-ICP, or the ``poses`` file to
    see what the odometry costs) checked per scan, the held-out tail (last 20 % by time),
-   training and held-out pairs; the trajectory is written;
+   training and held-out pairs, each pair's transform refined by ICP between its scans
+   (``refine_pairs``; off for exact poses); the trajectory is written;
 3. training within ``max_minutes``, split by ``BUDGET`` between the stages, each resumable
-   from its own checkpoint: 3DFeat-Net fine-tuned from the shipped weights on the pairs
-   (``featnet_loop``), the SKD cache for it (``skd_data``'s format), SKD's context pretraining
-   (``context_loop``) and SKD end to end (``skd_loop``);
+   from its own checkpoint and each starting from the shipped model, which it keeps unless the
+   recording's validation pairs say the tuned one is better: 3DFeat-Net fine-tuned on the
+   pairs (``featnet_loop``; kept by ``_choose_featnet``), the SKD cache for the 3DFeat-Net
+   kept (``skd_data``'s format), SKD fine-tuned for it (``skd_loop``) and the default
+   detector's student distilled from that SKD (``fast_loop``);
 4. report (``skd_ros.train.adapt_report``): shipped vs adapted weights on the held-out pairs,
    ``results.json``, ``report.md``, ``MODEL_CARD.md``; then ``<out>.partial`` becomes ``<out>``.
 
-Odometry and the report are not part of the training budget (their minutes are reported).
-The SKD cache, context and SKD stages run on the CPU; ``device`` moves the 3DFeat-Net
-fine-tuning and the evaluation.
+Odometry, pair refinement and the report are not part of the training budget (their minutes
+are reported). The SKD cache, SKD and student stages run on the CPU; ``device`` moves the
+3DFeat-Net fine-tuning and the evaluations.
 """
 
 from __future__ import annotations
@@ -33,22 +36,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from skd_ros.evaluation import EvaluationConfig, evaluate_pairs
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
-from skd_ros.nn.skd import file_sha256
+from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, file_sha256
+from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
 from skd_ros.pipeline import PipelineConfig
+from skd_ros.registration import RansacConfig
 from skd_ros.replay import plain
 from skd_ros.train.adapt_data import (
     KISS_ICP,
     AdaptError,
     Odometry,
+    PairTransforms,
     PoseFile,
     Recording,
     RecordingPairs,
+    RehearsalPairs,
     dense_enough,
     eval_pairs,
+    pair_transforms,
     poses_name,
     read_pose_file,
     read_recording,
+    refine_pairs,
     run_odometry,
     select_pairs,
     split,
@@ -60,17 +70,19 @@ from skd_ros.train.adapt_report import (
     report_markdown,
     write_trajectory,
 )
-from skd_ros.train.context_loop import ContextTrainConfig, train_context
 from skd_ros.train.data import PairConfig, TripletSampler
+from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir, teach_cached_pairs
+from skd_ros.train.fast_loop import FastTrainConfig, train_fast
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
-from skd_ros.train.skd_data import SkdDataConfig
+from skd_ros.train.skd_data import SkdDataConfig, cache_dir
 from skd_ros.train.skd_loop import SkdTrainConfig, train_skd
 
-BUDGET = {'featnet': 0.5, 'skd_cache': 0.25, 'context': 0.05, 'skd': 0.2}
+BUDGET = {'featnet': 0.25, 'skd_cache': 0.25, 'skd': 0.4, 'fast': 0.1}
 MIN_SKD_PAIRS = 5  # four training pairs and one validation pair
+FEATNET_VAL_PAIRS = 10  # training-part pairs kept out of training to choose the 3DFeat-Net
 MIN_FREE_BYTES = 500 * 2**20
 STATE_FILE = 'state.json'
-OUTPUTS = ('featnet.pt', 'skd.pt', 'MODEL_CARD.md', 'report.md', 'results.json',
+OUTPUTS = ('featnet.pt', 'skd.pt', 'skd_fast.pt', 'MODEL_CARD.md', 'report.md', 'results.json',
            'trajectory.tum', 'trajectory.png')  # fmt: skip
 
 __all__ = ['AdaptConfig', 'AdaptError', 'run_adapt']
@@ -93,6 +105,7 @@ class AdaptConfig:
     max_scans: int = 2000  # longer recordings are read every n-th scan
     min_scans: int = 30
     poses: str | None = None  # KITTI-format poses file (sensor frame) used instead of KISS-ICP
+    refine: bool = True  # each pair's transform refined by ICP (adapt_data.refine_pairs)
     min_fitness: float = 0.5  # pose check (adapt_data.pose_fitness), whatever the poses' source
     fitness_radius_m: float = 0.5
     min_kept_fraction: float = 0.5  # below: the odometry failed on most of the recording
@@ -101,6 +114,7 @@ class AdaptConfig:
     min_overlap: float = 0.3
     max_train_pairs: int = 2000
     max_eval_pairs: int = 20
+    rehearsal: float = 0.2  # share of training pairs from the shipped weights' simulated streams
     # 3DFeat-Net fine-tuning (the shipped model's loss terms; stage 2 from the start)
     featnet_lr: float = 1e-4
     featnet_steps: int = 100_000
@@ -112,9 +126,9 @@ class AdaptConfig:
     )
     # SKD
     num_candidates: int = 4096
-    context_steps: int = 3000
     skd_steps: int = 4000
     skd_val_every: int = 50
+    fast_steps: int = 3000
     # report
     num_keypoints: int = 512
     command: str = ''
@@ -132,13 +146,15 @@ class AdaptConfig:
         if not self.max_minutes > 0 or not self.checkpoint_minutes > 0:
             raise AdaptError('max_minutes and checkpoint_minutes must be > 0')
         for name in ('threads', 'max_scans', 'min_scans', 'max_train_pairs', 'max_eval_pairs',
-                     'featnet_steps', 'batch_size', 'val_triplets', 'context_steps',
-                     'skd_steps', 'skd_val_every', 'num_keypoints'):  # fmt: skip
+                     'featnet_steps', 'batch_size', 'val_triplets',
+                     'skd_steps', 'skd_val_every', 'fast_steps', 'num_keypoints'):  # fmt: skip
             if getattr(self, name) < 1:
                 raise AdaptError(f'{name}={getattr(self, name)}: must be >= 1')
         for name in ('min_fitness', 'min_kept_fraction', 'min_overlap'):
             if not 0 <= getattr(self, name) <= 1:
                 raise AdaptError(f'{name}={getattr(self, name)}: must be in [0, 1]')
+        if not 0 <= self.rehearsal < 1:
+            raise AdaptError(f'rehearsal={self.rehearsal}: must be in [0, 1)')
         if not 0 < self.holdout_fraction < 1:
             raise AdaptError(f'holdout_fraction={self.holdout_fraction}: must be in (0, 1)')
         low, high = self.pair_distance_m
@@ -166,8 +182,9 @@ class _Data:
     recording: Recording
     odometry: Odometry
     held_out: np.ndarray
-    train_pairs: list[tuple[int, int]]
-    eval_pairs: list[tuple[int, int]]
+    train_pairs: PairTransforms
+    val_pairs: PairTransforms  # training part, never trained on: choose the 3DFeat-Net
+    eval_pairs: PairTransforms
 
 
 def run_adapt(config: AdaptConfig) -> Path:
@@ -184,9 +201,9 @@ def run_adapt(config: AdaptConfig) -> Path:
         if fresh:  # nothing was trained: leave no folder behind
             shutil.rmtree(work)
         raise
-    state['minutes']['odometry'] = (time.monotonic() - clock) / 60
-    featnet, skd_pairs = _train(config, work, data, state)
-    _report(config, work, data, state, featnet, skd_pairs)
+    state['minutes']['odometry'] = (time.monotonic() - clock) / 60  # with the pairs' ICP
+    skd_pairs = _train(config, work, data, state)
+    _report(config, work, data, state, skd_pairs)
     return _finish(config, work)
 
 
@@ -243,6 +260,7 @@ def _finish(config: AdaptConfig, work: Path) -> Path:
     if missing:
         raise AdaptError(f'{work}: {missing} were not written; the run is not complete')
     shutil.rmtree(work / 'skd_cache', ignore_errors=True)
+    shutil.rmtree(work / 'fast_cache', ignore_errors=True)
     out = config.out_dir
     if out.exists():
         old = out.with_name(out.name + '.old')
@@ -280,8 +298,11 @@ def _data(config: AdaptConfig, work: Path, pose_file: PoseFile | None) -> _Data:
                             config.min_overlap, limit, seed)  # fmt: skip
 
     trainable = ~held_out & dense_enough(recording, config.pair)
-    train = pairs(np.flatnonzero(trainable), config.max_train_pairs, config.seed)
-    tail = pairs(np.flatnonzero(held_out), config.max_eval_pairs, config.seed + 1)
+    train, tail = _pair_transforms(config, work, recording, odometry, (
+        pairs(np.flatnonzero(trainable), config.max_train_pairs, config.seed),
+        pairs(np.flatnonzero(held_out), config.max_eval_pairs, config.seed + 1),
+    ))  # fmt: skip
+    val = {pair: train.pop(pair) for pair in list(train)[::10][:FEATNET_VAL_PAIRS]}
     low, high = config.pair_distance_m
     for name, found, need in (('training part', train, MIN_SKD_PAIRS), ('held-out tail', tail, 1)):
         if len(found) < need:
@@ -291,7 +312,39 @@ def _data(config: AdaptConfig, work: Path, pose_file: PoseFile | None) -> _Data:
                 f'too short or too still ({int(trainable.sum())} training scans are dense enough '
                 f'for {config.pair.sample_points}-point samples)'
             )
-    return _Data(recording, odometry, held_out, train, tail)
+    return _Data(recording, odometry, held_out, train, val, tail)
+
+
+def _pair_transforms(
+    config: AdaptConfig,
+    work: Path,
+    recording: Recording,
+    odometry: Odometry,
+    pairs: tuple[list[tuple[int, int]], list[tuple[int, int]]],
+) -> tuple[PairTransforms, PairTransforms]:
+    """Return the training and held-out pairs' transforms (ICP-refined unless told not to).
+
+    Kept in ``pairs.npz`` for a resumed run: its SKD cache and checkpoints were made with them.
+    """
+    path = work / 'pairs.npz'
+    if path.is_file():
+        with np.load(path) as saved:
+            return tuple(
+                dict(
+                    zip(map(tuple, saved[f'{name}_ij'].tolist()), saved[f'{name}_T'], strict=True)
+                )
+                for name in ('train', 'tail')
+            )
+    if config.refine:
+        found = tuple(refine_pairs(recording, odometry, chosen) for chosen in pairs)
+    else:
+        found = tuple(pair_transforms(odometry, chosen) for chosen in pairs)
+    arrays = {}
+    for name, transforms in zip(('train', 'tail'), found, strict=True):
+        arrays[f'{name}_ij'] = np.array(list(transforms), dtype=int).reshape(-1, 2)
+        arrays[f'{name}_T'] = np.array(list(transforms.values())).reshape(-1, 4, 4)
+    np.savez(path, **arrays)
+    return found
 
 
 def _odometry(
@@ -324,38 +377,67 @@ def _odometry(
 # -- training -----------------------------------------------------------------------------------
 
 
-def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> tuple[Path, int]:
-    """Run the four stages; return the adapted 3DFeat-Net file and the SKD pairs cached."""
-    featnet = work / 'featnet' / 'featnet.pt'
+def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
+    """Run the four stages (``featnet.pt``: the 3DFeat-Net kept); return the SKD pairs cached."""
     with _stage('featnet', config, work, state) as minutes:
         if minutes is not None:
             _fine_tune(config, work, data, minutes)
+            state['featnet_choice'] = _choose_featnet(config, work, data)
     skd_data = SkdDataConfig(
-        featnet_weights=str(featnet), cache=str(work / 'skd_cache'), num_pairs=MIN_SKD_PAIRS,
-        num_candidates=config.num_candidates, seed=config.seed, threads=config.threads,
+        featnet_weights=str(work / 'featnet.pt'), cache=str(work / 'skd_cache'),
+        num_pairs=MIN_SKD_PAIRS, num_candidates=config.num_candidates, seed=config.seed,
+        threads=config.threads,
     )  # fmt: skip
     with _stage('skd_cache', config, work, state) as minutes:
         if minutes is not None:
             deadline = time.monotonic() + 60 * minutes
-            state['skd_pairs'] = write_skd_cache(data.recording, data.odometry,
-                                                 data.train_pairs, skd_data, deadline,
-                                                 MIN_SKD_PAIRS)  # fmt: skip
-    with _stage('context', config, work, state) as minutes:
-        if minutes is not None:
-            train_context(ContextTrainConfig(
-                out=str(work / 'context'), data=skd_data, max_steps=config.context_steps,
-                max_minutes=minutes, val_every=min(100, config.context_steps),
-                seed=config.seed, threads=config.threads,
-            ), resume=True)  # fmt: skip
+            state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs, skd_data,
+                                                 deadline, MIN_SKD_PAIRS,
+                                                 config.rehearsal)  # fmt: skip
     with _stage('skd', config, work, state) as minutes:
         if minutes is not None:
             train_skd(SkdTrainConfig(
-                context=str(work / 'context' / 'context.pt'), out=str(work / 'skd'),
-                data=skd_data, max_steps=config.skd_steps, max_minutes=minutes,
+                init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(work / 'skd'), data=skd_data,
+                max_steps=config.skd_steps, max_minutes=minutes,
                 val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
                 threads=config.threads,
             ), resume=True)  # fmt: skip
-    return featnet, int(state['skd_pairs'])
+    fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
+                               cache=str(work / 'fast_cache'))  # fmt: skip
+    with _stage('fast', config, work, state) as minutes:
+        if minutes is not None:
+            teach_cached_pairs(cache_dir(skd_data), work / 'skd' / 'skd.pt',
+                               fast_cache_dir(fast_data))  # fmt: skip
+            train_fast(FastTrainConfig(
+                out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
+                max_steps=config.fast_steps, max_minutes=minutes,
+                val_every=min(100, config.fast_steps), seed=config.seed, threads=config.threads,
+            ), resume=True)  # fmt: skip
+    return int(state['skd_pairs'])
+
+
+def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
+    """Copy to ``featnet.pt`` the fine-tuned 3DFeat-Net if it beats the shipped one, else it.
+
+    Judged by the matching score of the ``featnet`` detector on the validation pairs (never
+    trained on): a short fine-tune can move the descriptors the wrong way (on a simulated
+    VLP-16 walk, 0.233 -> 0.188 in one 30-minute run, 0.216 -> 0.227 in another).
+    """
+    pairs = eval_pairs(data.recording, data.val_pairs, config.seed + 2)
+    candidates = {'shipped': DEFAULT_WEIGHTS, 'fine-tuned': work / 'featnet' / 'featnet.pt'}
+    scores = {}
+    for name, weights in candidates.items():
+        evaluation = EvaluationConfig(
+            methods=('featnet',), num_keypoints=(config.num_keypoints,),
+            pipeline=PipelineConfig(featnet_weights=str(weights), device=config.device,
+                                    seed=config.seed),
+            ransac=RansacConfig(seed=config.seed),
+        )  # fmt: skip
+        row = evaluate_pairs(pairs, evaluation)['detectors']['featnet'][str(config.num_keypoints)]
+        scores[name] = row['matching_score_1m']
+    kept = 'fine-tuned' if scores['fine-tuned'] > scores['shipped'] else 'shipped'
+    shutil.copyfile(candidates[kept], work / 'featnet.pt')
+    return {'val_pairs': len(pairs), 'matching_score_1m': scores, 'kept': kept}
 
 
 @contextmanager
@@ -383,7 +465,8 @@ def _fine_tune(config: AdaptConfig, work: Path, data: _Data, minutes: float) -> 
     run = work / 'featnet'
     pairs = RecordingPairs(data.recording, data.odometry, data.train_pairs)
     pair = replace(config.pair, random_yaw=True)
-    sampler = TripletSampler({}, pair, seed=config.seed, sims=[pairs])
+    mixed = RehearsalPairs(pairs, config.rehearsal, config.seed)
+    sampler = TripletSampler({}, pair, seed=config.seed, sims=[mixed])
     val = TripletSampler({}, pair, seed=12345, sims=[pairs]).batch(config.val_triplets)
     cfg = FeatNetTrainConfig(
         out=str(run), seed=config.seed, device=config.device, threads=config.threads,
@@ -400,15 +483,13 @@ def _fine_tune(config: AdaptConfig, work: Path, data: _Data, minutes: float) -> 
 # -- report -------------------------------------------------------------------------------------
 
 
-def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, featnet: Path,
-            skd_pairs: int) -> None:  # fmt: skip
-    shutil.copyfile(featnet, work / 'featnet.pt')
+def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs: int) -> None:
     shutil.copyfile(work / 'skd' / 'skd.pt', work / 'skd.pt')
-    pairs = eval_pairs(data.recording, data.odometry, data.eval_pairs, config.seed)
+    shutil.copyfile(work / 'fast' / 'skd_fast.pt', work / 'skd_fast.pt')
+    pairs = eval_pairs(data.recording, data.eval_pairs, config.seed)
     pipeline = PipelineConfig(num_candidates=config.num_candidates, device=config.device,
                               seed=config.seed)  # fmt: skip
-    rows = evaluate_weights(pairs, work / 'featnet.pt', work / 'skd.pt', pipeline,
-                            config.num_keypoints, config.seed)  # fmt: skip
+    rows = evaluate_weights(pairs, work, pipeline, config.num_keypoints, config.seed)
     minutes = {name: round(state['minutes'][name], 2) for name in BUDGET}
     minutes['total'] = round(sum(minutes.values()), 2)
     recording, odometry = data.recording, data.odometry
@@ -428,7 +509,12 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, featnet: 
         'pair_distance_m': list(config.pair_distance_m),
         'train_pairs': len(data.train_pairs),
         'skd_pairs': skd_pairs,
+        'rehearsal': config.rehearsal,
+        'refined_pairs': config.refine,
         'featnet_steps': _last_step(work / 'featnet' / 'log.jsonl'),
+        'featnet_choice': state['featnet_choice'],
+        'val_pairs': len(data.val_pairs),
+        'fast_step_kept': int(SkdFastNet.load(work / 'skd_fast.pt').metadata['step']),
         'featnet_sha256': file_sha256(work / 'featnet.pt'),
         'minutes': minutes,
         'odometry_minutes': round(state['minutes'].get('odometry', 0.0), 2),

@@ -16,17 +16,23 @@ Stages, in the order ``skd_ros.train.adapt`` calls them:
    is held out for the report; pairs are scans of one side and one segment ``min_pair_m`` to
    ``max_pair_m`` apart whose 1 m occupancy grids overlap by ``min_overlap``; training pairs
    only of scans ``dense_enough`` for the triplet sampler.
-4. ``RecordingPairs``: the pairs as the 3DFeat-Net triplet sampler draws them (a
+4. ``refine_pairs``: each pair's transform from the poses, refined by point-to-plane ICP
+   between its two scans (the odometry drifts over the metres between them); pairs ICP does
+   not hold are dropped. ``pair_transforms`` takes the poses as they are (exact poses given).
+5. ``RecordingPairs``: the pairs as the 3DFeat-Net triplet sampler draws them (a
    ``TripletSampler`` with ``sim_fraction`` 1 takes it in place of the simulator), the negative
    the training scan farthest from the anchor; ``write_skd_cache``: the pairs as the cached
    SKD training pairs of ``skd_ros.train.skd_data`` (same files, same validation split).
+   Both mix in a ``rehearsal`` share of pairs of the simulated streams the shipped weights
+   were trained on (``REHEARSAL_STREAMS``; never the recording's sensor unless the zoo has
+   it), so the adapted weights keep what they knew; validation pairs are the recording's.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,13 +46,18 @@ from skd_ros.evaluation import EvalPair, yaw_matrix, yawed_pair
 from skd_ros.kiss import KissError, KissIcpConfig, kiss_icp_poses
 from skd_ros.nn.ops import voxel_downsample
 from skd_ros.pipeline import Pipeline, PipelineConfig
-from skd_ros.train.data import PairConfig
-from skd_ros.train.skd_data import VAL_EVERY, SkdDataConfig, cache_dir, describe_cloud
+from skd_ros.train.data import SIM_SOURCES, PairConfig
+from skd_ros.train.skd_data import VAL_EVERY, SkdDataConfig, cache_dir, describe_cloud, sim_pair
 
 FITNESS_VOXEL_M = 0.25
 OVERLAP_CELL_M = 1.0
 PREVIOUS_SCANS = 5  # the scans a pose is checked against
 KISS_ICP = 'KISS-ICP'  # Odometry.source when the poses are estimated
+REFINE_VOXEL_M = 0.2
+REFINE_DISTANCES_M = (1.0, 0.5, 0.25)  # ICP's correspondence distances, coarse to fine
+REFINE_ITERATIONS = 30  # per distance
+MIN_REFINED_FITNESS = 0.2  # share of the source's points within 0.25 m after ICP
+REHEARSAL_STREAMS = 'zoo'  # the shipped weights' simulated training streams (train.data)
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a given pose
 
 
@@ -298,43 +309,107 @@ def relative_pose(poses: np.ndarray, target: int, source: int) -> np.ndarray:
     return np.linalg.inv(poses[target]) @ poses[source]
 
 
+PairTransforms = dict[tuple[int, int], np.ndarray]  # (i, j) -> T_i_j: scan j into scan i
+
+
+def pair_transforms(odometry: Odometry, pairs: list[tuple[int, int]]) -> PairTransforms:
+    """Each pair's transform from the poses as they are (poses trusted, e.g. exact ones)."""
+    return {(i, j): relative_pose(odometry.poses, i, j) for i, j in pairs}
+
+
+def refine_pairs(
+    recording: Recording, odometry: Odometry, pairs: list[tuple[int, int]], progress: bool = True
+) -> PairTransforms:
+    """Each pair's transform refined by point-to-plane ICP from the poses'; drop lost pairs.
+
+    Odometry drifts over the metres between a pair's scans (KISS-ICP on a simulated handheld
+    VLP-16 indoors: median 8.6 deg relative rotation error over 1-10 m, 0.4 deg after this);
+    labels and the report's reference come from these transforms. A pair whose fitness after
+    ICP is below ``MIN_REFINED_FITNESS`` is dropped.
+    """
+    clouds: dict[int, o3d.geometry.PointCloud] = {}
+
+    def cloud(n: int) -> o3d.geometry.PointCloud:
+        if n not in clouds:
+            clouds[n] = _voxel_cloud(recording.scans[n], REFINE_VOXEL_M)
+            clouds[n].estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(1.0, 30))
+        return clouds[n]
+
+    registration = o3d.pipelines.registration
+    criteria = registration.ICPConvergenceCriteria(max_iteration=REFINE_ITERATIONS)
+    refined = {}
+    for i, j in tqdm(pairs, desc='refine pairs (ICP)', unit='pair', disable=not progress):
+        transform = relative_pose(odometry.poses, i, j)
+        for distance in REFINE_DISTANCES_M:
+            result = registration.registration_icp(
+                cloud(j), cloud(i), distance, transform,
+                registration.TransformationEstimationPointToPlane(), criteria,
+            )  # fmt: skip
+            transform = result.transformation
+        if result.fitness >= MIN_REFINED_FITNESS:
+            refined[(i, j)] = np.asarray(transform)
+    return refined
+
+
 class RecordingPairs:
     """Training pairs in the interface ``TripletSampler`` draws simulated pairs from."""
 
-    def __init__(self, recording: Recording, odometry: Odometry, pairs: list[tuple[int, int]]):
+    def __init__(self, recording: Recording, odometry: Odometry, pairs: PairTransforms):
         if not pairs:
             raise AdaptError('no training pairs')
         self.scans = recording.scans
         self.poses = odometry.poses
-        self.pairs = pairs
+        self.pairs = list(pairs)
+        self.transforms = pairs
         self.members = np.array(sorted({n for pair in pairs for n in pair}))
 
     def pair(self, index: int) -> TrainingPair:
         """Pair ``index % len(pairs)``, its direction by ``index // len(pairs)``."""
         i, j = self.pairs[index % len(self.pairs)]
-        source, target = (i, j) if (index // len(self.pairs)) % 2 else (j, i)
+        transform = self.transforms[(i, j)]  # T_i_j
+        if (index // len(self.pairs)) % 2:
+            source, target = i, j
+            transform = np.linalg.inv(transform)
+        else:
+            source, target = j, i
         distance = np.linalg.norm(
             self.poses[self.members, :3, 3] - self.poses[source, :3, 3], axis=1
         )
         negative = int(self.members[np.argmax(distance)])
         return TrainingPair(
-            self.scans[source],
-            self.scans[target],
-            relative_pose(self.poses, target, source),
-            self.scans[negative],
+            self.scans[source], self.scans[target], transform, self.scans[negative]
         )
 
 
-def eval_pairs(
-    recording: Recording, odometry: Odometry, pairs: list[tuple[int, int]], seed: int
-) -> list[EvalPair]:
-    """Build the evaluation pairs: each source yawed at random (seeded), odometry as truth."""
+class RehearsalPairs:
+    """``RecordingPairs`` and, a ``share`` of the draws, pairs of the ``REHEARSAL_STREAMS``."""
+
+    def __init__(self, recording: RecordingPairs, share: float, seed: int) -> None:
+        self.recording = recording
+        self.share = share
+        self.rng = np.random.default_rng([seed, 0x4E4])
+        self.streams = _rehearsal_streams(seed, negatives=True)
+
+    def pair(self, index: int):
+        """Return training pair ``index``: the recording's, or a simulated one (``share``)."""
+        if self.rng.random() >= self.share:
+            return self.recording.pair(index)
+        n, stream = divmod(index, len(self.streams))
+        return self.streams[stream].pair(n)
+
+
+def _rehearsal_streams(seed: int, negatives: bool) -> list:
+    return [replace(source, seed=source.seed + seed).sampler(negatives=negatives)
+            for source in SIM_SOURCES[REHEARSAL_STREAMS]]  # fmt: skip
+
+
+def eval_pairs(recording: Recording, pairs: PairTransforms, seed: int) -> list[EvalPair]:
+    """Build the evaluation pairs: each source yawed at random (seeded), ``pairs`` as truth."""
     yaws = np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi, len(pairs))
     return [
-        yawed_pair(i, j, recording.scans[i], recording.scans[j],
-                   relative_pose(odometry.poses, i, j), float(yaw))
-        for (i, j), yaw in zip(pairs, yaws, strict=True)
-    ]  # fmt: skip
+        yawed_pair(i, j, recording.scans[i], recording.scans[j], transform, float(yaw))
+        for ((i, j), transform), yaw in zip(pairs.items(), yaws, strict=True)
+    ]
 
 
 def cache_index(k: int) -> int:
@@ -347,42 +422,64 @@ def cache_index(k: int) -> int:
 
 def write_skd_cache(
     recording: Recording,
-    odometry: Odometry,
-    pairs: list[tuple[int, int]],
+    pairs: PairTransforms,
     data: SkdDataConfig,
     deadline: float,
     min_pairs: int,
+    rehearsal: float = 0.0,
 ) -> int:
     """Cache the SKD pairs (``skd_data``'s files) until ``deadline`` (monotonic seconds).
 
-    At least ``min_pairs`` are written whatever the time; existing files are kept (resume).
-    Returns the number of pairs in the cache.
+    A ``rehearsal`` share of the training files holds a simulated pair of the
+    ``REHEARSAL_STREAMS`` instead (validation files: always the recording's). At least
+    ``min_pairs`` are written whatever the time; existing files are kept (resume). Returns the
+    number of pairs in the cache.
     """
     torch.set_num_threads(data.threads)
     out = cache_dir(data)
     out.mkdir(parents=True, exist_ok=True)
     pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=data.featnet_weights))
-    done = 0
-    for k, (i, j) in enumerate(tqdm(pairs, desc='skd cache', unit='pair')):
-        if k >= min_pairs and time.monotonic() > deadline:
-            break
-        path = out / f'pair_{cache_index(k):05d}.pt'
-        if not path.is_file():
-            _write_pair(pipeline, recording, odometry, (i, j), data, k, path)
-        done += 1
+    sources = SIM_SOURCES[REHEARSAL_STREAMS]
+    streams = _rehearsal_streams(data.seed, negatives=False) if rehearsal > 0 else []
+    scans = iter(pairs.items())
+    done = simulated = 0
+    with tqdm(desc='skd cache', unit='pair', total=len(pairs)) as bar:
+        for k in range(2 * len(pairs)):
+            if k >= min_pairs and time.monotonic() > deadline:
+                break
+            rng = np.random.default_rng([data.seed, 0xADA, k])
+            path = out / f'pair_{cache_index(k):05d}.pt'
+            if k % 5 != 4 and rng.random() < rehearsal:  # k % 5 == 4: validation (cache_index)
+                index, stream = divmod(simulated, len(streams))
+                simulated += 1
+                if not path.is_file():
+                    target, source, transform = sim_pair(streams[stream], index, rng)
+                    origin = f'rehearsal:{sources[stream].world}/{sources[stream].sensor}:{index}'
+                    _write_pair(pipeline, (target, source, transform, origin), data, k, rng, path)
+            else:
+                (i, j), transform = next(scans, ((-1, -1), None))
+                if transform is None:
+                    break
+                bar.update()
+                if not path.is_file():
+                    scan_pair = (recording.scans[i], recording.scans[j], transform,
+                                 f'{recording.source}:{i}-{j}')  # fmt: skip
+                    _write_pair(pipeline, scan_pair, data, k, rng, path)
+            done += 1
     return done
 
 
-def _write_pair(pipeline, recording, odometry, pair, data, k, path: Path) -> None:
-    i, j = pair
-    rng = np.random.default_rng([data.seed, 0xADA, k])
+def _write_pair(pipeline, pair, data, k: int, rng: np.random.Generator, path: Path) -> None:
+    """One cached pair, source yawed; the clouds are kept for the student (``fast_data``)."""
+    target, source, transform, origin = pair
     yaw = yaw_matrix(float(rng.uniform(0.0, 2.0 * math.pi)))
-    source = (recording.scans[j] @ yaw[:3, :3].T.astype(np.float32)).astype(np.float32)
+    source = (source @ yaw[:3, :3].T.astype(np.float32)).astype(np.float32)
+    model = pipeline.model
     blob = {
-        'target': describe_cloud(pipeline, pipeline.model, recording.scans[i], data, 2 * k),
-        'source': describe_cloud(pipeline, pipeline.model, source, data, 2 * k + 1),
-        'T_target_source': torch.from_numpy(relative_pose(odometry.poses, i, j) @ yaw.T).float(),
-        'origin': f'{recording.source}:{i}-{j}',
+        'target': describe_cloud(pipeline, model, target, data, 2 * k, True),
+        'source': describe_cloud(pipeline, model, source, data, 2 * k + 1, True),
+        'T_target_source': torch.from_numpy(transform @ yaw.T).float(),
+        'origin': origin,
     }
     torch.save(blob, path.with_name(path.name + '.tmp'))
     path.with_name(path.name + '.tmp').replace(path)

@@ -4,10 +4,10 @@
   TUM format (``stamp tx ty tz qx qy qz qw``, scan -> first scan) and a top-down plot of all
   scans (training part, held-out tail, dropped scans).
 - ``evaluate_weights``: the held-out pairs through ``skd_ros.evaluation.evaluate_pairs`` once
-  with the shipped weights and once with the adapted ones (detectors ``skd`` and ``featnet``),
-  the shipped default detector ``skd_fast`` (whose student is not adapted), and ISS keypoints
-  with oriented FPFH + RANSAC as the classical row. The reference poses are
-  the run's (KISS-ICP odometry, not ground truth, unless a poses file was given).
+  with the shipped weights and once with the adapted ones (the default detector ``skd_fast``,
+  ``skd`` and ``featnet``), and ISS keypoints with oriented FPFH + RANSAC as the classical row.
+  The reference transforms are the run's (KISS-ICP odometry refined by ICP per pair, not
+  ground truth, unless a poses file was given).
 - ``report_markdown``, ``model_card``: the two Markdown files; both name the poses' source.
 """
 
@@ -29,8 +29,7 @@ from skd_ros.pipeline import PipelineConfig  # noqa: E402
 from skd_ros.registration import RansacConfig  # noqa: E402
 from skd_ros.train.adapt_data import KISS_ICP, Odometry, Recording, poses_name  # noqa: E402
 
-LEARNED = ('skd', 'featnet')
-DEFAULT = 'skd_fast'  # the shipped default detector (its student is not adapted): a shipped row
+LEARNED = ('skd_fast', 'skd', 'featnet')  # skd_fast: the default detector
 CLASSICAL = 'iss+fpfh'
 
 
@@ -68,28 +67,29 @@ def write_trajectory(recording: Recording, odometry: Odometry, held_out: np.ndar
 
 def evaluate_weights(
     pairs: list[EvalPair],
-    featnet: Path,
-    skd: Path,
+    adapted: Path,
     pipeline: PipelineConfig,
     num_keypoints: int,
     seed: int,
 ) -> dict[str, dict]:
-    """Rows ``'<detector> (shipped|adapted)'`` and the classical row, each a summary at K."""
+    """Rows ``'<detector> (shipped|adapted)'`` and the classical row, each a summary at K.
+
+    ``adapted``: the folder with the adapted ``featnet.pt``, ``skd.pt`` and ``skd_fast.pt``.
+    """
     base = EvaluationConfig(
         num_keypoints=(num_keypoints,), pipeline=pipeline, ransac=RansacConfig(seed=seed)
     )
-    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, DEFAULT, CLASSICAL)))
-    adapted = evaluate_pairs(pairs, replace(
-        base,
-        methods=LEARNED,
-        pipeline=replace(pipeline, featnet_weights=str(featnet), skd_weights=str(skd)),
-    ))  # fmt: skip
+    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, CLASSICAL)))
+    weights = {f'{name}_weights': str(adapted / f'{name}.pt')
+               for name in ('featnet', 'skd', 'skd_fast')}  # fmt: skip
+    tuned = evaluate_pairs(
+        pairs, replace(base, methods=LEARNED, pipeline=replace(pipeline, **weights))
+    )
     key = str(num_keypoints)
     rows = {}
     for method in LEARNED:
         rows[f'{method} (shipped)'] = shipped['detectors'][method][key]
-        rows[f'{method} (adapted)'] = adapted['detectors'][method][key]
-    rows[f'{DEFAULT} (shipped, the default detector)'] = shipped['detectors'][DEFAULT][key]
+        rows[f'{method} (adapted)'] = tuned['detectors'][method][key]
     rows['ISS + oriented FPFH (classical)'] = shipped['detectors'][CLASSICAL][key]
     return rows
 
@@ -120,16 +120,19 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         f'{held["scans"]} scans, {held["pairs"]} pairs {summary["pair_distance_m"][0]:g}-'
         f'{summary["pair_distance_m"][1]:g} m apart (source yawed at random, seed '
         f'{summary["seed"]}); never trained on.',
-        reference_note(summary['poses']),
+        reference_note(summary['poses'], summary['refined_pairs']),
         f'K = {summary["num_keypoints"]} keypoints, {summary["num_candidates"]} candidates, '
         f'RANSAC per the protocol (1 m inliers); success: RTE <= {SUCCESS_RTE_M:g} m and RRE <= '
-        f'{SUCCESS_RRE_DEG:g} deg; RTE and RRE are means over successes.',
+        f'{SUCCESS_RRE_DEG:g} deg; RTE and RRE are means over successes. `skd_fast` is the '
+        'default detector (`skd_detector`), `skd` the paper\'s.',
         '',
         results_table(rows),
         '',
         f'Training: {summary["minutes"]["total"]:.1f} min of a {summary["max_minutes"]:g} min '
         f'budget ({_stages(summary["minutes"])}); {summary["train_pairs"]} training pairs, '
-        f'{summary["skd_pairs"]} of them cached for SKD.',
+        f'{summary["skd_pairs"]} pairs cached for SKD and its student; '
+        f'{_rehearsal(summary["rehearsal"])}. 3DFeat-Net: '
+        f'{_featnet_choice(summary["featnet_choice"])}.',
         '',
     ])  # fmt: skip
 
@@ -148,34 +151,60 @@ def model_card(summary: dict) -> str:
         f'{summary["held_out"]["fraction"]:.0%} by time)',
         f'- Pairs: {summary["train_pairs"]} training pairs '
         f'{summary["pair_distance_m"][0]:g}-{summary["pair_distance_m"][1]:g} m apart by '
-        f'{poses_name(summary["poses"])} ({summary["skd_pairs"]} cached for SKD), '
+        f'{poses_name(summary["poses"])} ({summary["skd_pairs"]} pairs cached for SKD); '
+        f'{_rehearsal(summary["rehearsal"])}; '
         f'{summary["held_out"]["pairs"]} held-out pairs for the report',
         f'- Training: 3DFeat-Net fine-tuned from the shipped weights for '
-        f'{summary["featnet_steps"]} steps, then SKD (context + Phi) retrained for it; '
+        f'{summary["featnet_steps"]} steps ({_featnet_choice(summary["featnet_choice"])}), '
+        'then the shipped SKD fine-tuned for the 3DFeat-Net kept, then the default detector\'s '
+        f'student (`skd_fast.pt`) distilled from that SKD, from the shipped student (step '
+        f'{summary["fast_step_kept"]} kept by validation); '
         f'{summary["minutes"]["total"]:.1f} min ({_stages(summary["minutes"])}) of a '
         f'{summary["max_minutes"]:g} min budget on {summary["device"]}',
         f'- Seed: {summary["seed"]}',
-        f'- `featnet.pt` sha256 `{summary["featnet_sha256"]}`; `skd.pt` is trained for it',
+        f'- `featnet.pt` sha256 `{summary["featnet_sha256"]}`; `skd.pt` is trained for it, '
+        '`skd_fast.pt` from `skd.pt`',
         f'- Command: `{summary["command"]}`',
         '',
-        'Use: `skd_detector --ros-args -p detector:=skd -p featnet_weights:=DIR/featnet.pt '
-        '-p skd_weights:=DIR/skd.pt`, or `skd_replay ... --detectors skd --weights '
-        'DIR/featnet.pt --skd-weights DIR/skd.pt`. Before/after numbers: `report.md`. The '
-        'poses used for training and for the report (`trajectory.tum`) are '
-        + ('KISS-ICP odometry, not ground truth.' if summary['poses'] == KISS_ICP else
-           f'those of `{summary["poses"]}` (`--poses`), not KISS-ICP odometry.'),
+        'Use (the default detector): `skd_detector --ros-args -p featnet_weights:=DIR/featnet.pt '
+        '-p skd_fast_weights:=DIR/skd_fast.pt`, or `skd_replay ... --weights DIR/featnet.pt '
+        '--skd-fast-weights DIR/skd_fast.pt`; the paper\'s SKD: `-p detector:=skd '
+        '-p skd_weights:=DIR/skd.pt` (`--detectors skd --skd-weights DIR/skd.pt`). '
+        'Before/after numbers: `report.md`. The poses used for training and for the report '
+        '(`trajectory.tum`) are '
+        + ('KISS-ICP odometry, not ground truth' if summary['poses'] == KISS_ICP else
+           f'those of `{summary["poses"]}` (`--poses`), not KISS-ICP odometry')
+        + ('; each pair\'s transform refined by ICP between its scans.'
+           if summary['refined_pairs'] else '.'),
         '',
     ])  # fmt: skip
 
 
-def reference_note(source: str) -> str:
-    """Write the report's line on the reference poses of ``Odometry.source``."""
+def reference_note(source: str, refined: bool) -> str:
+    """Write the report's line on the reference of ``Odometry.source``, ICP-``refined``."""
+    icp = ', each pair refined by ICP between its two scans' if refined else ''
     if source == KISS_ICP:
-        return ('Reference poses: the KISS-ICP odometry of the recording (no ground truth); '
-                'errors below are relative to it, not to the truth.')  # fmt: skip
+        return (f'Reference poses: the KISS-ICP odometry of the recording{icp} (no ground '
+                'truth); errors below are relative to it, not to the truth.')  # fmt: skip
     return (f'Reference poses: {source} (given with --poses, instead of KISS-ICP odometry; the '
-            'training pairs were chosen and aligned by them too); errors below are relative to '
-            'them, ground truth only as far as they are.')  # fmt: skip
+            f'training pairs were chosen and aligned by them too{icp}); errors below are '
+            'relative to them, ground truth only as far as they are.')  # fmt: skip
+
+
+def _featnet_choice(choice: dict) -> str:
+    if 'matching_score_1m' not in choice:
+        return f'the {choice["kept"]} one kept'
+    scores = choice['matching_score_1m']
+    return (f'the {choice["kept"]} one kept by the matching score on {choice["val_pairs"]} '
+            f'validation pairs never trained on: fine-tuned {scores["fine-tuned"]:.3f}, shipped '
+            f'{scores["shipped"]:.3f}')  # fmt: skip
+
+
+def _rehearsal(share: float) -> str:
+    if share == 0:
+        return 'no rehearsal pairs'
+    return (f'about {share:.0%} of the training pairs are rehearsal pairs of the simulated '
+            'streams the shipped weights trained on (against forgetting)')  # fmt: skip
 
 
 def _stages(minutes: dict[str, float]) -> str:

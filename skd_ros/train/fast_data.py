@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from skd_ros.detectors.base import random_subset
-from skd_ros.nn.skd import file_sha256
+from skd_ros.nn.skd import SkdNet, file_sha256
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.skd_data import PairSource, SkdDataConfig
 
@@ -84,3 +84,29 @@ def build_fast_cache(config: FastDataConfig, progress: bool = True) -> Path:
         torch.save(blob, path.with_suffix('.pt.tmp'))
         path.with_suffix('.pt.tmp').replace(path)
     return out
+
+
+def teach_cached_pairs(skd_cache: Path, skd_weights: Path, out: Path) -> int:
+    """Write the teacher's logits for the pairs of an SKD cache kept with their clouds.
+
+    ``skd_train adapt`` caches its recording's pairs for SKD with the clouds
+    (``describe_cloud(keep_cloud=True)``); SKD's logits come from the cached candidates
+    without a new 3DFeat-Net pass. Same file names, so the same validation split. Returns the
+    number of pairs written.
+    """
+    net = SkdNet.load(skd_weights)
+    layer = net.config.layer
+    out.mkdir(parents=True, exist_ok=True)
+    files = sorted(Path(skd_cache).glob('pair_*.pt'))
+    for path in tqdm(files, desc='skd_fast teacher', unit='pair'):
+        blob = torch.load(path, weights_only=True)
+        for side in ('target', 'source'):
+            cloud = blob[side]
+            with torch.no_grad():
+                logits = net(cloud['xyz'][None], cloud['score'][layer - 1][None],
+                             cloud['descriptor'][None])[0]  # fmt: skip
+            blob[side] = {key: cloud[key] for key in ('cloud', 'candidates', 'xyz', 'descriptor')}
+            blob[side]['teacher'] = logits.float()
+        torch.save(blob, out / (path.name + '.tmp'))
+        (out / (path.name + '.tmp')).replace(out / path.name)
+    return len(files)

@@ -4,9 +4,12 @@ Loss: binary cross-entropy of the student's logit against the teacher's likeliho
 targets) over random batches of the cached candidates of the training pairs, plus
 ``label_weight`` times SKD's own loss on its correspondence labels (``skd_loop``: balanced
 cross-entropy, descriptor nearest neighbour within 1 m), which the student may learn beyond
-the teacher. The model kept is the one with the best validation matching score of its own
-top-K on the held-out cached pairs, the measure by which SKD itself was chosen
-(``skd_loop.topk_matching_score``; the teacher's score on the same pairs is logged beside it).
+the teacher. ``init_weights`` starts from a trained student (its feature standardisation
+kept), as ``skd_train adapt`` does from the shipped one; it is then validated before the first
+step, so a fine-tune that never beats it keeps it. The model kept is the one with the best
+validation matching score of its own top-K on the held-out cached pairs, the measure by which
+SKD itself was chosen (``skd_loop.matching_score``; the teacher's score on the same pairs is
+logged beside it).
 kitti00 is never read.
 """
 
@@ -35,7 +38,8 @@ class FastTrainConfig:
 
     out: str = 'runs/skd_fast'
     data: FastDataConfig = field(default_factory=FastDataConfig)
-    student: FastConfig = field(default_factory=FastConfig)
+    student: FastConfig = field(default_factory=FastConfig)  # ignored with init_weights
+    init_weights: str | None = None
     lr: float = 1e-3
     batch: int = 8192  # candidates per step
     label_weight: float = 0.0
@@ -64,17 +68,19 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     train, val = load_cache(fast_cache_dir(cfg.data))
+    start_from = cfg.init_weights
+    net = SkdFastNet(cfg.student) if start_from is None else SkdFastNet.load(start_from)
     for pair in train + val:  # the student's input, from each cached cloud
         for side in ('target', 'source'):
             cloud = pair[side]
             cloud['features'] = shape_features(
-                cloud['cloud'], cfg.student.scales, cloud['candidates']
+                cloud['cloud'], net.config.scales, cloud['candidates']
             )
     features, target = _stack(train, 'features'), torch.sigmoid(_stack(train, 'teacher'))
     if cfg.label_weight > 0:  # SKD's labels: a descriptor similarity matrix per pair
         labels = torch.cat([torch.cat(correspondence_labels(p)) for p in train])
-    net = SkdFastNet(cfg.student)
-    net.fit_standardisation(features)
+    if cfg.init_weights is None:
+        net.fit_standardisation(features)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     step, best = 0, -1.0
@@ -94,6 +100,12 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
+    if cfg.init_weights is not None and step == 0:  # the start is a candidate too
+        net.eval()
+        with torch.no_grad():
+            best = matching_score(val, lambda c: net(c['features']), cfg.val_k)
+        net.save(out / 'skd_fast.pt', **shas, step=0, val_ms=best, **info)
+        log.write(json.dumps({'step': 0, 'val_ms': best}) + '\n')
     start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd_fast')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:

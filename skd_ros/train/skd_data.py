@@ -90,7 +90,8 @@ def _moved_copy(scan: np.ndarray, config: SkdDataConfig, rng: np.random.Generato
     return source.astype(np.float32), np.linalg.inv(moved)
 
 
-def _sim_pair(sampler, index: int, rng: np.random.Generator):
+def sim_pair(sampler, index: int, rng: np.random.Generator):
+    """Return pair ``index`` of a simulated ``sampler``: target, source (yawed at random), T."""
     pair = sampler.pair(index)
     yaw = np.eye(4)
     yaw[:3, :3] = _rotation(rng.uniform(0, 2 * np.pi), 0.0, 0.0)
@@ -117,23 +118,35 @@ class PairSource:
             source, transform = _moved_copy(self.scans[name], self.config, rng)
             return self.scans[name], source, transform, f'real:{name}'
         index, stream = divmod(i // 2, len(self.sources))  # the streams in turn
-        target, source, transform = _sim_pair(self.samplers[stream], index, rng)
+        target, source, transform = sim_pair(self.samplers[stream], index, rng)
         s = self.sources[stream]
         return target, source, transform, f'sim:{s.world}/{s.sensor}/{s.rig}:{index}'
 
 
 def describe_cloud(
-    pipeline: Pipeline, model: FeatNet, points: np.ndarray, config: SkdDataConfig, seed: int
+    pipeline: Pipeline,
+    model: FeatNet,
+    points: np.ndarray,
+    config: SkdDataConfig,
+    seed: int,
+    keep_cloud: bool = False,
 ) -> dict[str, torch.Tensor]:
-    """Candidates of one raw cloud: xyz (M,3), score (4,M) for layers 1-4, descriptor (M,D)."""
+    """Candidates of one raw cloud: xyz (M,3), score (4,M) for layers 1-4, descriptor (M,D).
+
+    ``keep_cloud`` adds the preprocessed cloud (N,3) and the candidates' rows (M,) in it, what
+    the ``skd_fast`` student computes its features from.
+    """
     cloud = torch.from_numpy(pipeline.preprocess(points)[0])
     candidates = random_subset(len(cloud), config.num_candidates, seed, 'cpu')
     result = compute_saliency(model, cloud, candidates, LAYERS, config.mode)
-    return {
+    blob = {
         'xyz': cloud[candidates].clone(),
         'score': torch.stack([result.score[layer] for layer in LAYERS]),
         'descriptor': result.descriptor.clone(),
     }
+    if keep_cloud:
+        blob.update(cloud=cloud, candidates=candidates)
+    return blob
 
 
 def build_cache(

@@ -8,7 +8,10 @@ stacked clouds, each class weighted by half the inverse of its count (balanced).
 as fitted; the 3DFeat-Net is fixed (its saliency and descriptors are cached). The model kept is
 the one with the best validation matching score of its own top-K (``val_k`` per cloud; the
 evaluation's metric on held-out cached pairs, never kitti00). ``layer=0`` picks the saliency
-layer with the best validation matching score of the untrained score s_i.
+layer with the best validation matching score of the untrained score s_i. ``init_weights``
+starts from a trained SKD instead of a pretrained context (its PCA, context, Phi and layer;
+``skd_train adapt`` fine-tunes the shipped one for its 3DFeat-Net), validated before the first
+step so that a fine-tune that never beats it keeps it.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
 class SkdTrainConfig:
     """SKD training run."""
 
-    context: str = 'runs/context/context.pt'
+    context: str = 'runs/context/context.pt'  # not read with init_weights
+    init_weights: str | None = None  # a trained skd.pt to fine-tune (layer, hidden, inputs too)
     out: str = 'runs/skd'
     data: SkdDataConfig = field(default_factory=SkdDataConfig)
     layer: int = 0  # 0: choose on the validation pairs
@@ -133,32 +137,12 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     train, val = load_cache(cache_dir(cfg.data))
-    pretrained = torch.load(cfg.context, weights_only=True)
-    sha = pretrained['featnet_sha256']
-    if sha != file_sha256(cfg.data.featnet_weights):
-        raise ValueError(
-            f'{cfg.context}: pretrained for featnet {sha[:12]}, not {cfg.data.featnet_weights}'
-        )
     sweep = choose_layer(val, cfg.val_k)
-    layer = cfg.layer or max(sweep, key=sweep.get)
-    context_cfg = pretrained['context_config']
-    context_cfg = ContextConfig(
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in context_cfg.items()}
-    )
-    net = SkdNet(
-        SkdConfig(
-            layer=layer,
-            mode=cfg.data.mode,
-            pca_dim=pretrained['pca_dim'],
-            hidden=cfg.hidden,
-            use_saliency=cfg.use_saliency,
-            use_descriptor=cfg.use_descriptor,
-            use_context=cfg.use_context,
-            context=context_cfg,
-        )
-    )
-    net.pca.load_state_dict(pretrained['pca_state'])
-    net.context.load_state_dict(pretrained['context_state'])
+    if cfg.init_weights is None:
+        net, sha = _from_context(cfg, cfg.layer or max(sweep, key=sweep.get))
+    else:
+        net, sha = SkdNet.load(cfg.init_weights), file_sha256(cfg.data.featnet_weights)
+    layer = net.config.layer
     opt = torch.optim.Adam(
         [
             {'params': net.phi.parameters(), 'lr': cfg.lr},
@@ -185,6 +169,11 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
+    if cfg.init_weights is not None and step == 0:  # the start is a candidate too
+        with torch.no_grad():
+            best = matching_score(val, lambda cloud: _logits(net, cloud, layer), cfg.val_k)
+        net.save(out / 'skd.pt', sha, step=0, val_ms=best, seed=cfg.seed, **info)
+        log.write(json.dumps({'step': 0, 'val_ms': best}) + '\n')
     start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
@@ -220,6 +209,35 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     if not (out / 'skd.pt').is_file():
         net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
     return out
+
+
+def _from_context(cfg: SkdTrainConfig, layer: int) -> tuple[SkdNet, str]:
+    """Build a new SKD around the pretrained context and PCA; return it, its 3DFeat-Net sha."""
+    pretrained = torch.load(cfg.context, weights_only=True)
+    sha = pretrained['featnet_sha256']
+    if sha != file_sha256(cfg.data.featnet_weights):
+        raise ValueError(
+            f'{cfg.context}: pretrained for featnet {sha[:12]}, not {cfg.data.featnet_weights}'
+        )
+    context_cfg = pretrained['context_config']
+    context_cfg = ContextConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in context_cfg.items()}
+    )
+    net = SkdNet(
+        SkdConfig(
+            layer=layer,
+            mode=cfg.data.mode,
+            pca_dim=pretrained['pca_dim'],
+            hidden=cfg.hidden,
+            use_saliency=cfg.use_saliency,
+            use_descriptor=cfg.use_descriptor,
+            use_context=cfg.use_context,
+            context=context_cfg,
+        )
+    )
+    net.pca.load_state_dict(pretrained['pca_state'])
+    net.context.load_state_dict(pretrained['context_state'])
+    return net, sha
 
 
 def ablation(cfg: SkdTrainConfig, inputs: str) -> SkdTrainConfig:
