@@ -233,6 +233,9 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
         assert str(saved['source']) == str(poses_file)
     message = _adapt_fails([walk, '--out', str(out), '--resume', '--no-refine', *TINY])
     assert f'started with the poses of {poses_file}, not the KISS-ICP poses' in message
+    message = _adapt_fails([walk, '--poses', str(poses_file), '--out', str(out), '--resume',
+                            *TINY])  # fmt: skip
+    assert 'started without the ICP refinement' in message and '--no-refine' in message
     assert partial.is_dir() and not out.exists()
 
     monkeypatch.setattr(adapt, '_train', shipped)

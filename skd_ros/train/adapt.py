@@ -324,11 +324,19 @@ def _pair_transforms(
 ) -> tuple[PairTransforms, PairTransforms]:
     """Return the training and held-out pairs' transforms (ICP-refined unless told not to).
 
-    Kept in ``pairs.npz`` for a resumed run: its SKD cache and checkpoints were made with them.
+    Kept in ``pairs.npz`` for a resumed run: its SKD cache and checkpoints were made with them,
+    so resuming with the other ``refine`` is refused.
     """
     path = work / 'pairs.npz'
     if path.is_file():
         with np.load(path) as saved:
+            if bool(saved['refined']) != config.refine:
+                was = 'with' if saved['refined'] else 'without'
+                raise AdaptError(
+                    f'--resume: {work} was started {was} the ICP refinement of the pairs: resume '
+                    f'{"without" if saved["refined"] else "with"} --no-refine, or start again '
+                    'with --force'
+                )
             return tuple(
                 dict(
                     zip(map(tuple, saved[f'{name}_ij'].tolist()), saved[f'{name}_T'], strict=True)
@@ -339,7 +347,7 @@ def _pair_transforms(
         found = tuple(refine_pairs(recording, odometry, chosen) for chosen in pairs)
     else:
         found = tuple(pair_transforms(odometry, chosen) for chosen in pairs)
-    arrays = {}
+    arrays = {'refined': np.array(config.refine)}
     for name, transforms in zip(('train', 'tail'), found, strict=True):
         arrays[f'{name}_ij'] = np.array(list(transforms), dtype=int).reshape(-1, 2)
         arrays[f'{name}_T'] = np.array(list(transforms.values())).reshape(-1, 4, 4)
