@@ -18,7 +18,7 @@ from pathlib import Path
 
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.pipeline import PipelineConfig
-from skd_ros.train.adapt_data import eval_pairs, read_recording, relative_pose
+from skd_ros.train.adapt_data import eval_pairs, pair_transforms, read_recording
 from skd_ros.train.adapt_report import evaluate_weights, results_table
 
 DETECTORS = ('skd_fast', 'skd')
@@ -35,7 +35,7 @@ def main(argv: list[str]) -> int:
     for held_out in runs:
         result = json.loads((held_out / 'results.json').read_text())
         pairs = [(p['i'], p['j']) for p in result['rows']['skd (adapted)']['per_pair']]
-        pairs_yawed = eval_pairs(rec, {(i, j): relative_pose(truth, i, j) for i, j in pairs}, 0)
+        pairs_yawed = eval_pairs(rec, pair_transforms(truth, pairs), 0)
         rows = {}
         for run in runs:
             got = evaluate_weights(pairs_yawed, run, PipelineConfig(), 512, 0)

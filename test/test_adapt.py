@@ -19,6 +19,7 @@ from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS
 from skd_ros.pipeline import Pipeline, PipelineConfig
+from skd_ros.registration import pose_errors
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
 from skd_ros.train import adapt, adapt_data
@@ -222,7 +223,11 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
             shutil.copyfile(weights, work / run / weights.name)
         (work / 'featnet' / 'log.jsonl').write_text('')
         shutil.copyfile(DEFAULT_WEIGHTS, work / 'featnet.pt')
-        state['featnet_choice'] = {'kept': 'shipped'}
+        state['featnet_choice'] = {
+            'val_pairs': 1,
+            'kept': 'shipped',
+            'matching_score_1m': {'shipped': 0.2, 'fine-tuned': 0.1},
+        }
         return 0
 
     monkeypatch.setattr(adapt_data, 'kiss_icp_poses', no_kiss_icp)
@@ -271,19 +276,14 @@ def test_refine_pairs_undoes_odometry_drift(walk):
     drift[:3, 3] = (0.2, -0.1, 0.0)
     drifted = truth.copy()
     drifted[20:] = truth[20:] @ drift  # every scan from 20 on: the drift between 10 and 30
-    n = len(truth)
-    odometry = adapt_data.Odometry(drifted, np.ones(n), np.ones(n, bool), np.zeros(n, int), 'x')
     pairs = [(10, 30), (5, 25), (12, 22)]
-    refined = adapt_data.refine_pairs(recording, odometry, pairs, progress=False)
+    refined = adapt_data.refine_pairs(recording, drifted, pairs, progress=False)
     assert list(refined) == pairs
-    for i, j in pairs:
-        error = np.linalg.inv(np.linalg.inv(truth[i]) @ truth[j]) @ refined[(i, j)]
-        before = np.linalg.inv(np.linalg.inv(truth[i]) @ truth[j]) @ (
-            np.linalg.inv(drifted[i]) @ drifted[j]
-        )
-        angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
-        assert np.degrees(np.arccos((np.trace(before[:3, :3]) - 1) / 2)) > 2.9
-        assert angle < 0.5 and np.linalg.norm(error[:3, 3]) < 0.05, (i, j, angle)
+    for (i, j), guess in adapt_data.pair_transforms(drifted, pairs).items():
+        exact = adapt_data.relative_pose(truth, i, j)
+        assert pose_errors(guess, exact).rre_deg > 2.9
+        error = pose_errors(refined[(i, j)], exact)
+        assert error.rre_deg < 0.5 and error.rte_m < 0.05, (i, j, error)
 
 
 def test_skd_cache_rehearses_the_shipped_streams(walk, tmp_path):
@@ -291,9 +291,7 @@ def test_skd_cache_rehearses_the_shipped_streams(walk, tmp_path):
     recording = adapt_data.read_recording(walk, None, 1000)
     with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
         truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
-    n = len(truth)
-    odometry = adapt_data.Odometry(truth, np.ones(n), np.ones(n, bool), np.zeros(n, int), 'x')
-    pairs = adapt_data.pair_transforms(odometry, [(i, i + 8) for i in range(0, 30, 3)])
+    pairs = adapt_data.pair_transforms(truth, [(i, i + 8) for i in range(0, 30, 3)])
     data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path),
                          num_candidates=128, threads=1)  # fmt: skip
     written = adapt_data.write_skd_cache(recording, pairs, data, 0.0, 10, rehearsal=0.5)

@@ -344,9 +344,9 @@ def _pair_transforms(
                 for name in ('train', 'tail')
             )
     if config.refine:
-        found = tuple(refine_pairs(recording, odometry, chosen) for chosen in pairs)
+        found = tuple(refine_pairs(recording, odometry.poses, chosen) for chosen in pairs)
     else:
-        found = tuple(pair_transforms(odometry, chosen) for chosen in pairs)
+        found = tuple(pair_transforms(odometry.poses, chosen) for chosen in pairs)
     arrays = {'refined': np.array(config.refine)}
     for name, transforms in zip(('train', 'tail'), found, strict=True):
         arrays[f'{name}_ij'] = np.array(list(transforms), dtype=int).reshape(-1, 2)

@@ -312,13 +312,13 @@ def relative_pose(poses: np.ndarray, target: int, source: int) -> np.ndarray:
 PairTransforms = dict[tuple[int, int], np.ndarray]  # (i, j) -> T_i_j: scan j into scan i
 
 
-def pair_transforms(odometry: Odometry, pairs: list[tuple[int, int]]) -> PairTransforms:
-    """Each pair's transform from the poses as they are (poses trusted, e.g. exact ones)."""
-    return {(i, j): relative_pose(odometry.poses, i, j) for i, j in pairs}
+def pair_transforms(poses: np.ndarray, pairs: list[tuple[int, int]]) -> PairTransforms:
+    """Each pair's transform from ``poses`` as they are (poses trusted, e.g. exact ones)."""
+    return {(i, j): relative_pose(poses, i, j) for i, j in pairs}
 
 
 def refine_pairs(
-    recording: Recording, odometry: Odometry, pairs: list[tuple[int, int]], progress: bool = True
+    recording: Recording, poses: np.ndarray, pairs: list[tuple[int, int]], progress: bool = True
 ) -> PairTransforms:
     """Each pair's transform refined by point-to-plane ICP from the poses'; drop lost pairs.
 
@@ -339,7 +339,7 @@ def refine_pairs(
     criteria = registration.ICPConvergenceCriteria(max_iteration=REFINE_ITERATIONS)
     refined = {}
     for i, j in tqdm(pairs, desc='refine pairs (ICP)', unit='pair', disable=not progress):
-        transform = relative_pose(odometry.poses, i, j)
+        transform = relative_pose(poses, i, j)
         for distance in REFINE_DISTANCES_M:
             result = registration.registration_icp(
                 cloud(j), cloud(i), distance, transform,

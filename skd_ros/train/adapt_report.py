@@ -192,8 +192,6 @@ def reference_note(source: str, refined: bool) -> str:
 
 
 def _featnet_choice(choice: dict) -> str:
-    if 'matching_score_1m' not in choice:
-        return f'the {choice["kept"]} one kept'
     scores = choice['matching_score_1m']
     return (f'the {choice["kept"]} one kept by the matching score on {choice["val_pairs"]} '
             f'validation pairs never trained on: fine-tuned {scores["fine-tuned"]:.3f}, shipped '

@@ -169,9 +169,14 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
-    if cfg.init_weights is not None and step == 0:  # the start is a candidate too
+
+    def validate() -> float:
+        net.eval()
         with torch.no_grad():
-            best = matching_score(val, lambda cloud: _logits(net, cloud, layer), cfg.val_k)
+            return matching_score(val, lambda cloud: _logits(net, cloud, layer), cfg.val_k)
+
+    if cfg.init_weights is not None and step == 0:  # the start is a candidate too
+        best = validate()
         net.save(out / 'skd.pt', sha, step=0, val_ms=best, seed=cfg.seed, **info)
         log.write(json.dumps({'step': 0, 'val_ms': best}) + '\n')
     start = time.monotonic()
@@ -194,11 +199,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         bar.update()
         record = {'step': step, 'loss': float(loss), 'minutes': (time.monotonic() - start) / 60}
         if step % cfg.val_every == 0 or step == cfg.max_steps:
-            net.eval()
-            with torch.no_grad():
-                record['val_ms'] = matching_score(
-                    val, lambda cloud: _logits(net, cloud, layer), cfg.val_k
-                )
+            record['val_ms'] = validate()
             if record['val_ms'] > best:
                 best = record['val_ms']
                 net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
