@@ -16,20 +16,21 @@ import torch
 from skd_ros.cloud import points_from_xyz
 from skd_ros.datasets import BagWriter, open_dataset
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS
+from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.registration import pose_errors
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
 from skd_ros.train import adapt, adapt_data
-from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
+from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache, load_pairs
+from skd_ros.train.skd_loop import SkdTrainConfig, train_skd
 
 TINY = ['--max-minutes', '1', '--pair-distance', '0.3', '10', '--max-eval-pairs', '2',
         '--featnet-steps', '2', '--skd-steps', '5', '--fast-steps', '5',
         '--num-candidates', '256', '--num-keypoints', '64', '--support-points', '2048',
         '--sample-points', '1024', '--num-clusters', '128',
-        '--checkpoint-minutes', '0.01']  # fmt: skip
+        '--checkpoint-minutes', '0.01', '--guard-pairs', '2']  # fmt: skip
 
 
 def _simulate(out, scans: int) -> str:
@@ -108,6 +109,11 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     results = json.loads((out / 'results.json').read_text())
     assert results['held_out']['pairs'] == 2 and results['train_pairs'] >= adapt.MIN_SKD_PAIRS
     assert 'skd (adapted)' in results['rows']
+    guard = results['guard']  # what each kept model scores on the forgetting guard's pairs
+    assert guard['pairs'] == 2 and 'Forgetting guard' in report
+    for name in ('skd', 'skd_fast'):
+        assert guard[name]['floor'] <= guard[name]['shipped']
+        assert guard[name]['adapted'] >= guard[name]['floor'], name
     kept = results['kept_scans']
     assert len((out / 'trajectory.tum').read_text().splitlines()) == kept
     card = (out / 'MODEL_CARD.md').read_text()
@@ -227,7 +233,9 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
             'val_pairs': 1,
             'kept': 'shipped',
             'matching_score_1m': {'shipped': 0.2, 'fine-tuned': 0.1},
+            'guard': {'skd_ms': {'shipped': 0.3, 'fine-tuned': 0.3}, 'skd_floor': 0.285},
         }
+        state['fast_guard'] = {'ms': {'shipped': 0.3, 'start': 0.3}, 'floor': 0.285}
         return 0
 
     monkeypatch.setattr(adapt_data, 'kiss_icp_poses', no_kiss_icp)
@@ -304,3 +312,35 @@ def test_skd_cache_rehearses_the_shipped_streams(walk, tmp_path):
     for blob in train + val:  # the clouds the student's features need are kept
         cloud = blob['source']
         assert torch.equal(cloud['cloud'][cloud['candidates']], cloud['xyz'])
+
+
+def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
+    """SKD's fine-tune keeps a better checkpoint only while it scores >= the floor on the guard.
+
+    The same run twice: without a floor it keeps its best validation step; with a floor no
+    step can reach, it keeps the shipped start (step 0).
+    """
+    recording = adapt_data.read_recording(walk, None, 1000)
+    with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
+        truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
+    pairs = adapt_data.pair_transforms(truth, [(i, i + 8) for i in range(0, 30, 3)])
+    data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path / 'cache'),
+                         num_candidates=128, threads=1)  # fmt: skip
+    adapt_data.write_skd_cache(recording, pairs, data, 0.0, 10)
+    guard = adapt_data.write_guard_cache(data, tmp_path / 'guard', 2)
+    blobs = load_pairs(guard)
+    assert len(blobs) == 2 and all(b['origin'].startswith('guard:') for b in blobs)
+    kept = {}
+    for floor in (0.0, 1.01):
+        run = SkdTrainConfig(init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(tmp_path / str(floor)),
+                             data=data, lr=0.05, context_lr=0.01, max_steps=8, val_every=1,
+                             val_k=16, guard=str(guard), guard_floor=floor, threads=1)  # fmt: skip
+        train_skd(run)
+        rows = [json.loads(line) for line in (tmp_path / str(floor) / 'log.jsonl').open()]
+        scored = [row for row in rows if 'val_ms' in row]
+        assert [row['step'] for row in scored] == list(range(9))
+        assert all(0.0 <= row['guard_ms'] <= 1.0 for row in scored)
+        kept[floor] = SkdNet.load(tmp_path / str(floor) / 'skd.pt').metadata['step']
+        best = max(scored, key=lambda row: row['val_ms'])  # the first of equals, as the loop
+        assert kept[floor] == (best['step'] if floor == 0.0 else 0)
+    assert kept[0.0] > 0, 'the unguarded run kept a step past the start: the test can fail'

@@ -310,6 +310,18 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
     )
     ap.add_argument('--fast-steps', type=int, default=d.fast_steps, help='step cap (skd_fast)')
     ap.add_argument(
+        '--guard-pairs',
+        type=int,
+        default=d.guard_pairs,
+        help='simulated pairs (never trained on) a tuned model must not score worse on',
+    )
+    ap.add_argument(
+        '--forget-tolerance',
+        type=float,
+        default=d.forget_tolerance,
+        help='the most a tuned model may lose on the guard pairs vs the shipped (0.05: 5%%)',
+    )
+    ap.add_argument(
         '--no-refine',
         dest='refine',
         action='store_false',
@@ -342,6 +354,8 @@ def _run_adapt(args: argparse.Namespace) -> None:
         skd_steps=args.skd_steps,
         fast_steps=args.fast_steps,
         rehearsal=args.rehearsal,
+        guard_pairs=args.guard_pairs,
+        forget_tolerance=args.forget_tolerance,
         refine=args.refine,
         num_candidates=args.num_candidates,
         num_keypoints=args.num_keypoints,

@@ -14,7 +14,9 @@
    recording's validation pairs say the tuned one is better: 3DFeat-Net fine-tuned on the
    pairs (``featnet_loop``; kept by ``_choose_featnet``), the SKD cache for the 3DFeat-Net
    kept (``skd_data``'s format), SKD fine-tuned for it (``skd_loop``) and the default
-   detector's student distilled from that SKD (``fast_loop``);
+   detector's student distilled from that SKD (``fast_loop``); none may forget: each keeps a
+   tuned model only while its matching score on the forgetting guard's simulated pairs
+   (``write_guard_cache``) stays within ``forget_tolerance`` of the shipped weights';
 4. report (``skd_ros.train.adapt_report``): shipped vs adapted weights on the held-out pairs,
    ``results.json``, ``report.md``, ``MODEL_CARD.md``; then ``<out>.partial`` becomes ``<out>``.
 
@@ -38,7 +40,7 @@ import torch
 
 from skd_ros.evaluation import EvaluationConfig, evaluate_pairs
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, file_sha256
+from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet, file_sha256
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
 from skd_ros.pipeline import PipelineConfig
 from skd_ros.registration import RansacConfig
@@ -62,6 +64,7 @@ from skd_ros.train.adapt_data import (
     run_odometry,
     select_pairs,
     split,
+    write_guard_cache,
     write_skd_cache,
 )
 from skd_ros.train.adapt_report import (
@@ -72,10 +75,15 @@ from skd_ros.train.adapt_report import (
 )
 from skd_ros.train.data import PairConfig, TripletSampler
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir, teach_cached_pairs
-from skd_ros.train.fast_loop import FastTrainConfig, train_fast
+from skd_ros.train.fast_loop import (
+    FastTrainConfig,
+    add_features,
+    fast_matching_score,
+    train_fast,
+)
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
-from skd_ros.train.skd_data import SkdDataConfig, cache_dir
-from skd_ros.train.skd_loop import SkdTrainConfig, train_skd
+from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_pairs
+from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
 BUDGET = {'featnet': 0.25, 'skd_cache': 0.25, 'skd': 0.4, 'fast': 0.1}
 MIN_SKD_PAIRS = 5  # four training pairs and one validation pair
@@ -113,8 +121,10 @@ class AdaptConfig:
     pair_distance_m: tuple[float, float] = (1.0, 10.0)
     min_overlap: float = 0.3
     max_train_pairs: int = 2000
-    max_eval_pairs: int = 20
+    max_eval_pairs: int = 40
     rehearsal: float = 0.2  # share of training pairs from the shipped weights' simulated streams
+    guard_pairs: int = 24  # simulated pairs of the forgetting guard (write_guard_cache)
+    forget_tolerance: float = 0.05  # the most a kept model may lose on them vs the shipped
     # 3DFeat-Net fine-tuning (the shipped model's loss terms; stage 2 from the start)
     featnet_lr: float = 1e-4
     featnet_steps: int = 100_000
@@ -146,15 +156,16 @@ class AdaptConfig:
         if not self.max_minutes > 0 or not self.checkpoint_minutes > 0:
             raise AdaptError('max_minutes and checkpoint_minutes must be > 0')
         for name in ('threads', 'max_scans', 'min_scans', 'max_train_pairs', 'max_eval_pairs',
-                     'featnet_steps', 'batch_size', 'val_triplets',
+                     'guard_pairs', 'featnet_steps', 'batch_size', 'val_triplets',
                      'skd_steps', 'skd_val_every', 'fast_steps', 'num_keypoints'):  # fmt: skip
             if getattr(self, name) < 1:
                 raise AdaptError(f'{name}={getattr(self, name)}: must be >= 1')
         for name in ('min_fitness', 'min_kept_fraction', 'min_overlap'):
             if not 0 <= getattr(self, name) <= 1:
                 raise AdaptError(f'{name}={getattr(self, name)}: must be in [0, 1]')
-        if not 0 <= self.rehearsal < 1:
-            raise AdaptError(f'rehearsal={self.rehearsal}: must be in [0, 1)')
+        for name in ('rehearsal', 'forget_tolerance'):
+            if not 0 <= getattr(self, name) < 1:
+                raise AdaptError(f'{name}={getattr(self, name)}: must be in [0, 1)')
         if not 0 < self.holdout_fraction < 1:
             raise AdaptError(f'holdout_fraction={self.holdout_fraction}: must be in (0, 1)')
         low, high = self.pair_distance_m
@@ -402,13 +413,15 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
             state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs, skd_data,
                                                  deadline, MIN_SKD_PAIRS,
                                                  config.rehearsal)  # fmt: skip
+    guard = _guard_folder(config, work, work / 'featnet.pt')
     with _stage('skd', config, work, state) as minutes:
         if minutes is not None:
             train_skd(SkdTrainConfig(
                 init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(work / 'skd'), data=skd_data,
                 max_steps=config.skd_steps, max_minutes=minutes,
                 val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
-                threads=config.threads,
+                threads=config.threads, guard=str(guard),
+                guard_floor=state['featnet_choice']['guard']['skd_floor'],
             ), resume=True)  # fmt: skip
     fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
                                cache=str(work / 'fast_cache'))  # fmt: skip
@@ -416,10 +429,12 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
         if minutes is not None:
             teach_cached_pairs(cache_dir(skd_data), work / 'skd' / 'skd.pt',
                                fast_cache_dir(fast_data))  # fmt: skip
+            state['fast_guard'] = _fast_guard(config, work, guard)
             train_fast(FastTrainConfig(
                 out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
                 max_steps=config.fast_steps, max_minutes=minutes,
                 val_every=min(100, config.fast_steps), seed=config.seed, threads=config.threads,
+                guard=str(guard), guard_floor=state['fast_guard']['floor'],
             ), resume=True)  # fmt: skip
     return int(state['skd_pairs'])
 
@@ -429,7 +444,10 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
 
     Judged by the matching score of the ``featnet`` detector on the validation pairs (never
     trained on): a short fine-tune can move the descriptors the wrong way (on a simulated
-    VLP-16 walk, 0.233 -> 0.188 in one 30-minute run, 0.216 -> 0.227 in another).
+    VLP-16 walk, 0.233 -> 0.188 in one 30-minute run, 0.216 -> 0.227 in another); and it
+    must not forget: the shipped SKD on its descriptors of the guard's pairs must score within
+    ``forget_tolerance`` of the shipped SKD on the shipped ones (whose floor SKD's fine-tune
+    keeps to, ``guard['skd_floor']``).
     """
     pairs = eval_pairs(data.recording, data.val_pairs, config.seed + 2)
     candidates = {'shipped': DEFAULT_WEIGHTS, 'fine-tuned': work / 'featnet' / 'featnet.pt'}
@@ -443,9 +461,44 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
         )  # fmt: skip
         row = evaluate_pairs(pairs, evaluation)['detectors']['featnet'][str(config.num_keypoints)]
         scores[name] = row['matching_score_1m']
-    kept = 'fine-tuned' if scores['fine-tuned'] > scores['shipped'] else 'shipped'
+    skd = SkdNet.load(DEFAULT_SKD_WEIGHTS)
+    guard = {
+        name: skd_matching_score(
+            skd, load_pairs(_guard_folder(config, work, weights)), SkdTrainConfig.val_k
+        )
+        for name, weights in candidates.items()
+    }
+    floor = (1 - config.forget_tolerance) * guard['shipped']
+    better = scores['fine-tuned'] > scores['shipped'] and guard['fine-tuned'] >= floor
+    kept = 'fine-tuned' if better else 'shipped'
     shutil.copyfile(candidates[kept], work / 'featnet.pt')
-    return {'val_pairs': len(pairs), 'matching_score_1m': scores, 'kept': kept}
+    return {'val_pairs': len(pairs), 'matching_score_1m': scores, 'kept': kept,
+            'guard': {'skd_ms': guard, 'skd_floor': floor}}  # fmt: skip
+
+
+def _guard_folder(config: AdaptConfig, work: Path, featnet: Path) -> Path:
+    """Return the guard's pairs described by the 3DFeat-Net ``featnet`` (cached once)."""
+    data = SkdDataConfig(featnet_weights=str(featnet), num_candidates=config.num_candidates,
+                         seed=config.seed, threads=config.threads)  # fmt: skip
+    out = work / 'guard' / file_sha256(featnet)[:12]
+    return write_guard_cache(data, out, config.guard_pairs)
+
+
+def _fast_guard(config: AdaptConfig, work: Path, guard: Path) -> dict:
+    """Return the student's guard scores and floor.
+
+    The floor: the shipped student on the shipped 3DFeat-Net's guard pairs less
+    ``forget_tolerance``, or its start (on the kept 3DFeat-Net's) if that is lower.
+    """
+    student = SkdFastNet.load(DEFAULT_FAST_WEIGHTS)
+    scores = {}
+    for name, folder in (('shipped', _guard_folder(config, work, DEFAULT_WEIGHTS)),
+                         ('start', guard)):  # fmt: skip
+        pairs = load_pairs(folder)
+        add_features(student, pairs)
+        scores[name] = fast_matching_score(student, pairs, FastTrainConfig.val_k)
+    floor = min((1 - config.forget_tolerance) * scores['shipped'], scores['start'])
+    return {'ms': scores, 'floor': floor}
 
 
 @contextmanager
@@ -523,6 +576,7 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs
         'featnet_choice': state['featnet_choice'],
         'val_pairs': len(data.val_pairs),
         'fast_step_kept': int(SkdFastNet.load(work / 'skd_fast.pt').metadata['step']),
+        'guard': _guard_summary(config, work, state),
         'featnet_sha256': file_sha256(work / 'featnet.pt'),
         'minutes': minutes,
         'odometry_minutes': round(state['minutes'].get('odometry', 0.0), 2),
@@ -540,6 +594,21 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs
     (work / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
     (work / 'report.md').write_text(report_markdown(summary, rows))
     (work / 'MODEL_CARD.md').write_text(model_card(summary))
+
+
+def _guard_summary(config: AdaptConfig, work: Path, state: dict) -> dict:
+    """Return the forgetting guard's scores: shipped, floor and adapted, per detector."""
+    skd, fast = SkdNet.load(work / 'skd.pt'), SkdFastNet.load(work / 'skd_fast.pt')
+    choice = state['featnet_choice']['guard']
+    return {
+        'pairs': config.guard_pairs,
+        'tolerance': config.forget_tolerance,
+        'skd': {'shipped': choice['skd_ms']['shipped'], 'floor': choice['skd_floor'],
+                'adapted': skd.metadata.get('guard_ms')},
+        'skd_fast': {'shipped': state['fast_guard']['ms']['shipped'],
+                     'floor': state['fast_guard']['floor'],
+                     'adapted': fast.metadata.get('guard_ms')},
+    }  # fmt: skip
 
 
 def _last_step(log: Path) -> int:

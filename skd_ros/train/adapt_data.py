@@ -26,6 +26,9 @@ Stages, in the order ``skd_ros.train.adapt`` calls them:
    Both mix in a ``rehearsal`` share of pairs of the simulated streams the shipped weights
    were trained on (``REHEARSAL_STREAMS``; never the recording's sensor unless the zoo has
    it), so the adapted weights keep what they knew; validation pairs are the recording's.
+6. ``write_guard_cache``: pairs of new worlds of those streams, never trained on, the
+   forgetting guard's: a stage keeps a tuned model only while it scores on them within
+   ``forget_tolerance`` of the shipped weights (``skd_ros.train.adapt``).
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ REFINE_DISTANCES_M = (1.0, 0.5, 0.25)  # ICP's correspondence distances, coarse 
 REFINE_ITERATIONS = 30  # per distance
 MIN_REFINED_FITNESS = 0.2  # share of the source's points within 0.25 m after ICP
 REHEARSAL_STREAMS = 'zoo'  # the shipped weights' simulated training streams (train.data)
+GUARD_SEED = 0x6A4D  # offsets the streams' seeds: the guard's worlds are not the rehearsal's
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a given pose
 
 
@@ -467,6 +471,29 @@ def write_skd_cache(
                     _write_pair(pipeline, scan_pair, data, k, rng, path)
             done += 1
     return done
+
+
+def write_guard_cache(data: SkdDataConfig, out: Path, count: int) -> Path:
+    """Cache ``count`` pairs of the rehearsal streams' kinds in new worlds; return ``out``.
+
+    Described by ``data.featnet_weights`` in ``write_skd_cache``'s format (with the clouds, for
+    the student); never trained on. Existing files are kept (resume).
+    """
+    torch.set_num_threads(data.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=data.featnet_weights))
+    sources = SIM_SOURCES[REHEARSAL_STREAMS]
+    streams = _rehearsal_streams(data.seed + GUARD_SEED, negatives=False)
+    for k in tqdm(range(count), desc='forgetting guard', unit='pair'):
+        path = out / f'pair_{k:05d}.pt'
+        if path.is_file():
+            continue
+        rng = np.random.default_rng([data.seed, GUARD_SEED, k])
+        index, stream = divmod(k, len(streams))
+        target, source, transform = sim_pair(streams[stream], index, rng)
+        origin = f'guard:{sources[stream].world}/{sources[stream].sensor}:{index}'
+        _write_pair(pipeline, (target, source, transform, origin), data, k, rng, path)
+    return out
 
 
 def _write_pair(pipeline, pair, data, k: int, rng: np.random.Generator, path: Path) -> None:

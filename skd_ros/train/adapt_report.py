@@ -132,7 +132,7 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         f'budget ({_stages(summary["minutes"])}); {summary["train_pairs"]} training pairs, '
         f'{summary["skd_pairs"]} pairs cached for SKD and its student; '
         f'{_rehearsal(summary["rehearsal"])}. 3DFeat-Net: '
-        f'{_featnet_choice(summary["featnet_choice"])}.',
+        f'{_featnet_choice(summary["featnet_choice"])}. {_guard(summary["guard"])}',
         '',
     ])  # fmt: skip
 
@@ -196,6 +196,19 @@ def _featnet_choice(choice: dict) -> str:
     return (f'the {choice["kept"]} one kept by the matching score on {choice["val_pairs"]} '
             f'validation pairs never trained on: fine-tuned {scores["fine-tuned"]:.3f}, shipped '
             f'{scores["shipped"]:.3f}')  # fmt: skip
+
+
+def _guard(guard: dict) -> str:
+    scores = '; '.join(
+        f'{name} shipped {g["shipped"]:.3f}, floor {g["floor"]:.3f}, '
+        f'adapted {_num(g["adapted"], 3)}'
+        for name, g in (('skd', guard['skd']), ('skd_fast', guard['skd_fast']))
+    )
+    return (
+        f'Forgetting guard: a tuned model is kept only while its matching score on '
+        f'{guard["pairs"]} simulated pairs of new worlds of those streams (never trained '
+        f"on) stays within {guard['tolerance']:.0%} of the shipped weights' ({scores})."
+    )
 
 
 def _rehearsal(share: float) -> str:

@@ -9,13 +9,15 @@ kept), as ``skd_train adapt`` does from the shipped one; it is then validated be
 step, so a fine-tune that never beats it keeps it. The model kept is the one with the best
 validation matching score of its own top-K on the held-out cached pairs, the measure by which
 SKD itself was chosen (``skd_loop.matching_score``; the teacher's score on the same pairs is
-logged beside it).
+logged beside it); with a ``guard``, only while its score on those pairs (what the start was
+trained on) stays at least ``guard_floor``, as in ``skd_loop``.
 kitti00 is never read.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,7 +30,7 @@ from skd_ros.nn.skd import file_sha256
 from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
-from skd_ros.train.skd_data import load_cache
+from skd_ros.train.skd_data import load_cache, load_pairs
 from skd_ros.train.skd_loop import balanced_bce, correspondence_labels, matching_score
 
 
@@ -47,6 +49,8 @@ class FastTrainConfig:
     max_minutes: float = 15.0
     val_every: int = 100
     val_k: int = 256
+    guard: str | None = None  # folder of SKD-cached pairs (with clouds) not to forget
+    guard_floor: float = 0.0  # the least matching score on them a kept checkpoint may have
     seed: int = 0
     threads: int = 2
 
@@ -61,6 +65,23 @@ def _stack(pairs: list[dict], key: str) -> torch.Tensor:
     return torch.cat([p[side][key] for p in pairs for side in ('target', 'source')])
 
 
+def add_features(net: SkdFastNet, pairs: list[dict]) -> None:
+    """Compute the student's input of each cached cloud (``features``) from its cloud."""
+    for pair in pairs:
+        for side in ('target', 'source'):
+            cloud = pair[side]
+            cloud['features'] = shape_features(
+                cloud['cloud'], net.config.scales, cloud['candidates']
+            )
+
+
+def fast_matching_score(net: SkdFastNet, pairs: list[dict], k: int) -> float:
+    """``matching_score`` of the student's top ``k`` on pairs with ``features`` (no grad)."""
+    net.eval()
+    with torch.no_grad():
+        return matching_score(pairs, lambda cloud: net(cloud['features']), k)
+
+
 def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     """Distil per ``cfg``; write ``<out>/skd_fast.pt`` (best on validation); return ``out``."""
     torch.set_num_threads(cfg.threads)
@@ -70,12 +91,8 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     train, val = load_cache(fast_cache_dir(cfg.data))
     start_from = cfg.init_weights
     net = SkdFastNet(cfg.student) if start_from is None else SkdFastNet.load(start_from)
-    for pair in train + val:  # the student's input, from each cached cloud
-        for side in ('target', 'source'):
-            cloud = pair[side]
-            cloud['features'] = shape_features(
-                cloud['cloud'], net.config.scales, cloud['candidates']
-            )
+    guard = [] if cfg.guard is None else load_pairs(Path(cfg.guard))
+    add_features(net, train + val + guard)
     features, target = _stack(train, 'features'), torch.sigmoid(_stack(train, 'teacher'))
     if cfg.label_weight > 0:  # SKD's labels: a descriptor similarity matrix per pair
         labels = torch.cat([torch.cat(correspondence_labels(p)) for p in train])
@@ -96,20 +113,24 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         'val_pairs': len(val),
         'train_candidates': len(features),
         'teacher_val_ms': matching_score(val, lambda c: c['teacher'], cfg.val_k),
+        'guard_pairs': len(guard),
+        'guard_floor': cfg.guard_floor,
     }
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
 
-    def validate() -> float:
-        net.eval()
-        with torch.no_grad():
-            return matching_score(val, lambda c: net(c['features']), cfg.val_k)
+    def validate() -> dict[str, float]:
+        scores = {'val_ms': fast_matching_score(net, val, cfg.val_k)}
+        if guard:
+            scores['guard_ms'] = fast_matching_score(net, guard, cfg.val_k)
+        return scores
 
     if cfg.init_weights is not None and step == 0:  # the start is a candidate too
-        best = validate()
-        net.save(out / 'skd_fast.pt', **shas, step=0, val_ms=best, **info)
-        log.write(json.dumps({'step': 0, 'val_ms': best}) + '\n')
+        scores = validate()
+        best = scores['val_ms']
+        net.save(out / 'skd_fast.pt', **shas, step=0, **scores, **info)
+        log.write(json.dumps({'step': 0, **scores}) + '\n')
     start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd_fast')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
@@ -124,12 +145,13 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         opt.step()
         step += 1
         bar.update()
-        record = {'step': step, 'loss': float(loss), 'minutes': (time.monotonic() - start) / 60}
+        record = {'step': step, 'loss': loss.item(), 'minutes': (time.monotonic() - start) / 60}
         if step % cfg.val_every == 0 or step == cfg.max_steps:
-            record['val_ms'] = validate()
-            if record['val_ms'] > best:
-                best = record['val_ms']
-                net.save(out / 'skd_fast.pt', **shas, step=step, val_ms=best, **info)
+            scores = validate()
+            record.update(scores)
+            if scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= cfg.guard_floor:
+                best = scores['val_ms']
+                net.save(out / 'skd_fast.pt', **shas, step=step, **scores, **info)
             save_training(ckpt_path, {'net': net}, opt, generator, step, best)
             bar.set_postfix(
                 val_ms=f'{record["val_ms"]:.3f}', teacher=f'{info["teacher_val_ms"]:.3f}'

@@ -177,6 +177,14 @@ def build_cache(
     return out
 
 
+def load_pairs(folder: Path) -> list[dict]:
+    """Every cached pair of a folder, in index order (no split: e.g. the forgetting guard's)."""
+    files = sorted(Path(folder).glob('pair_*.pt'))
+    if not files:
+        raise FileNotFoundError(f'{folder}: no cached pairs')
+    return [torch.load(path, weights_only=True) for path in files]
+
+
 def load_cache(folder: Path) -> tuple[list[dict], list[dict]]:
     """(train pairs, validation pairs) of a cache folder, in index order."""
     files = sorted(Path(folder).glob('pair_*.pt'))

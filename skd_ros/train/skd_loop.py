@@ -11,12 +11,15 @@ evaluation's metric on held-out cached pairs, never kitti00). ``layer=0`` picks 
 layer with the best validation matching score of the untrained score s_i. ``init_weights``
 starts from a trained SKD instead of a pretrained context (its PCA, context, Phi and layer;
 ``skd_train adapt`` fine-tunes the shipped one for its 3DFeat-Net), validated before the first
-step so that a fine-tune that never beats it keeps it.
+step so that a fine-tune that never beats it keeps it. With a ``guard`` (cached pairs of
+what the start was trained on, never trained on here) a better checkpoint is kept only while
+its matching score on them stays at least ``guard_floor``: a fine-tune must not forget.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -31,7 +34,7 @@ from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.context_loop import random_yaw
-from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
+from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache, load_pairs
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,8 @@ class SkdTrainConfig:
     max_minutes: float = 25.0
     val_every: int = 100
     val_k: int = 256
+    guard: str | None = None  # folder of cached pairs a kept checkpoint must not forget
+    guard_floor: float = 0.0  # the least matching score on them a kept checkpoint may have
     seed: int = 0
     threads: int = 2
 
@@ -124,6 +129,13 @@ def choose_layer(val: list[dict], k: int) -> dict[int, float]:
     }
 
 
+def skd_matching_score(net: SkdNet, pairs: list[dict], k: int) -> float:
+    """``matching_score`` of ``net``'s top ``k`` on cached pairs (eval mode, no gradients)."""
+    net.eval()
+    with torch.no_grad():
+        return matching_score(pairs, lambda cloud: _logits(net, cloud, net.config.layer), k)
+
+
 def _logits(net: SkdNet, cloud: dict, layer: int, generator=None) -> torch.Tensor:
     xyz = cloud['xyz'] if generator is None else random_yaw(cloud['xyz'], generator)
     s = cloud['score'][layer - 1]
@@ -137,6 +149,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     train, val = load_cache(cache_dir(cfg.data))
+    guard = [] if cfg.guard is None else load_pairs(Path(cfg.guard))
     sweep = choose_layer(val, cfg.val_k)
     if cfg.init_weights is None:
         net, sha = _from_context(cfg, cfg.layer or max(sweep, key=sweep.get))
@@ -165,20 +178,24 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         'num_candidates': cfg.data.num_candidates,
         'sim_sources': cfg.data.sim_sources,
         'positive_fraction': positive / max(1, total),
+        'guard_pairs': len(guard),
+        'guard_floor': cfg.guard_floor,
     }
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
 
-    def validate() -> float:
-        net.eval()
-        with torch.no_grad():
-            return matching_score(val, lambda cloud: _logits(net, cloud, layer), cfg.val_k)
+    def validate() -> dict[str, float]:
+        scores = {'val_ms': skd_matching_score(net, val, cfg.val_k)}
+        if guard:
+            scores['guard_ms'] = skd_matching_score(net, guard, cfg.val_k)
+        return scores
 
     if cfg.init_weights is not None and step == 0:  # the start is a candidate too
-        best = validate()
-        net.save(out / 'skd.pt', sha, step=0, val_ms=best, seed=cfg.seed, **info)
-        log.write(json.dumps({'step': 0, 'val_ms': best}) + '\n')
+        scores = validate()
+        best = scores['val_ms']
+        net.save(out / 'skd.pt', sha, step=0, seed=cfg.seed, **scores, **info)
+        log.write(json.dumps({'step': 0, **scores}) + '\n')
     start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
@@ -197,12 +214,13 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         opt.step()
         step += 1
         bar.update()
-        record = {'step': step, 'loss': float(loss), 'minutes': (time.monotonic() - start) / 60}
+        record = {'step': step, 'loss': loss.item(), 'minutes': (time.monotonic() - start) / 60}
         if step % cfg.val_every == 0 or step == cfg.max_steps:
-            record['val_ms'] = validate()
-            if record['val_ms'] > best:
-                best = record['val_ms']
-                net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
+            scores = validate()
+            record.update(scores)
+            if scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= cfg.guard_floor:
+                best = scores['val_ms']
+                net.save(out / 'skd.pt', sha, step=step, seed=cfg.seed, **scores, **info)
             save_training(ckpt_path, {'net': net}, opt, generator, step, best)
         log.write(json.dumps(record) + '\n')
         log.flush()
