@@ -85,6 +85,7 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     assert not partial.exists()
     for name in adapt.OUTPUTS:
         assert (out / name).is_file(), name
+    assert not any((out / cache).exists() for cache in ('skd_cache', 'fast_cache', 'guard'))
     steps = [json.loads(line) for line in (out / 'featnet' / 'log.jsonl').read_text().splitlines()]
     assert [row['step'] for row in steps] == [1, 2], 'the finished stage is not run again'
 

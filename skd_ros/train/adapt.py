@@ -266,12 +266,12 @@ def _save_state(work: Path, state: dict) -> None:
 
 
 def _finish(config: AdaptConfig, work: Path) -> Path:
-    """Drop the SKD cache, then make ``<out>.partial`` the output (replacing an old one)."""
+    """Drop the caches, then make ``<out>.partial`` the output (replacing an old one)."""
     missing = [name for name in OUTPUTS if not (work / name).is_file()]
     if missing:
         raise AdaptError(f'{work}: {missing} were not written; the run is not complete')
-    shutil.rmtree(work / 'skd_cache', ignore_errors=True)
-    shutil.rmtree(work / 'fast_cache', ignore_errors=True)
+    for cache in ('skd_cache', 'fast_cache', 'guard'):
+        shutil.rmtree(work / cache, ignore_errors=True)
     out = config.out_dir
     if out.exists():
         old = out.with_name(out.name + '.old')
