@@ -5,7 +5,7 @@
 CACHE: a folder for the guard's cached pairs (one per 3DFeat-Net, reused); RUN_DIR: ``skd_train
 adapt`` outputs (``featnet.pt``, ``skd.pt``, ``skd_fast.pt``). Prints, per run and detector, the
 matching score on the guard's pairs (the defaults of ``AdaptConfig``: 24 pairs, 4096
-candidates, seed 0) and its change against the shipped weights, to set beside kitti00: does
+candidates, K 512, seed 0) and its change against the shipped weights, to set beside kitti00: does
 the guard see what kitti00 sees? A bench script, for docs/RESULTS.md (issue 12).
 """
 
@@ -19,9 +19,9 @@ from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet, file_sha256
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
 from skd_ros.train.adapt import AdaptConfig
 from skd_ros.train.adapt_data import write_guard_cache
-from skd_ros.train.fast_loop import FastTrainConfig, add_features, fast_matching_score
+from skd_ros.train.fast_loop import add_features, fast_matching_score
 from skd_ros.train.skd_data import SkdDataConfig, load_pairs
-from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score
+from skd_ros.train.skd_loop import skd_matching_score
 
 
 def guard_scores(cache: Path, featnet: Path, skd: Path, fast: Path) -> dict[str, float]:
@@ -33,8 +33,8 @@ def guard_scores(cache: Path, featnet: Path, skd: Path, fast: Path) -> dict[str,
     student = SkdFastNet.load(fast)
     add_features(student, pairs)
     return {
-        'skd': skd_matching_score(SkdNet.load(skd), pairs, SkdTrainConfig.val_k),
-        'skd_fast': fast_matching_score(student, pairs, FastTrainConfig.val_k),
+        'skd': skd_matching_score(SkdNet.load(skd), pairs, d.num_keypoints),
+        'skd_fast': fast_matching_score(student, pairs, d.num_keypoints),
     }
 
 

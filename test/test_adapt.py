@@ -301,15 +301,17 @@ def test_skd_cache_rehearses_the_shipped_streams(walk, tmp_path):
     with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
         truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
     pairs = adapt_data.pair_transforms(truth, [(i, i + 8) for i in range(0, 30, 3)])
+    validation = adapt_data.pair_transforms(truth, [(30, 38)])
     data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path),
                          num_candidates=128, threads=1)  # fmt: skip
-    written = adapt_data.write_skd_cache(recording, pairs, data, 0.0, 10, rehearsal=0.5)
-    assert written == 10
+    written = adapt_data.write_skd_cache(recording, pairs, validation, data, 0.0, 10, 0.5)
+    assert written == 10, 'one validation pair: its second slot (k = 9) stays empty'
     train, val = load_cache(cache_dir(data))
     origins = [p['origin'] for p in train]
     assert any(o.startswith('rehearsal:') for o in origins), origins
     assert any(o.startswith(walk) for o in origins), origins
-    assert len(val) == 2 and all(p['origin'].startswith(walk) for p in val)
+    assert not any(o.endswith(':30-38') for o in origins)
+    assert [p['origin'] for p in val] == [f'{walk}:30-38'], 'the validation block only'
     for blob in train + val:  # the clouds the student's features need are kept
         cloud = blob['source']
         assert torch.equal(cloud['cloud'][cloud['candidates']], cloud['xyz'])
@@ -325,9 +327,10 @@ def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
     with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
         truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
     pairs = adapt_data.pair_transforms(truth, [(i, i + 8) for i in range(0, 30, 3)])
+    validation = adapt_data.pair_transforms(truth, [(30, 38), (31, 39)])
     data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path / 'cache'),
                          num_candidates=128, threads=1)  # fmt: skip
-    adapt_data.write_skd_cache(recording, pairs, data, 0.0, 10)
+    adapt_data.write_skd_cache(recording, pairs, validation, data, 0.0, 10)
     guard = adapt_data.write_guard_cache(data, tmp_path / 'guard', 2)
     blobs = load_pairs(guard)
     assert len(blobs) == 2 and all(b['origin'].startswith('guard:') for b in blobs)

@@ -300,6 +300,12 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
         help='distance of the scans of a pair',
     )
     ap.add_argument('--max-eval-pairs', type=int, default=d.max_eval_pairs)
+    ap.add_argument(
+        '--val-fraction',
+        type=float,
+        default=d.val_fraction,
+        help='share of the time just before the held-out tail that validates (never trained on)',
+    )
     ap.add_argument('--featnet-steps', type=int, default=d.featnet_steps, help='step cap')
     ap.add_argument('--skd-steps', type=int, default=d.skd_steps, help='step cap')
     ap.add_argument(
@@ -350,6 +356,7 @@ def _run_adapt(args: argparse.Namespace) -> None:
         min_scans=args.min_scans,
         pair_distance_m=tuple(args.pair_distance),
         max_eval_pairs=args.max_eval_pairs,
+        val_fraction=args.val_fraction,
         featnet_steps=args.featnet_steps,
         skd_steps=args.skd_steps,
         fast_steps=args.fast_steps,

@@ -87,7 +87,7 @@ from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
 BUDGET = {'featnet': 0.25, 'skd_cache': 0.25, 'skd': 0.4, 'fast': 0.1}
 MIN_SKD_PAIRS = 5  # four training pairs and one validation pair
-FEATNET_VAL_PAIRS = 10  # training-part pairs kept out of training to choose the 3DFeat-Net
+FEATNET_VAL_PAIRS = 10  # of the validation pairs, those that choose the 3DFeat-Net
 MIN_FREE_BYTES = 500 * 2**20
 STATE_FILE = 'state.json'
 OUTPUTS = ('featnet.pt', 'skd.pt', 'skd_fast.pt', 'MODEL_CARD.md', 'report.md', 'results.json',
@@ -118,10 +118,12 @@ class AdaptConfig:
     fitness_radius_m: float = 0.5
     min_kept_fraction: float = 0.5  # below: the odometry failed on most of the recording
     holdout_fraction: float = 0.2
+    val_fraction: float = 0.15  # of the time just before the tail: validation, never trained on
     pair_distance_m: tuple[float, float] = (1.0, 10.0)
     min_overlap: float = 0.3
     max_train_pairs: int = 2000
     max_eval_pairs: int = 40
+    max_val_pairs: int = 100
     rehearsal: float = 0.2  # share of training pairs from the shipped weights' simulated streams
     guard_pairs: int = 24  # simulated pairs of the forgetting guard (write_guard_cache)
     forget_tolerance: float = 0.05  # the most a kept model may lose on them vs the shipped
@@ -138,7 +140,7 @@ class AdaptConfig:
     num_candidates: int = 4096
     skd_steps: int = 4000
     skd_val_every: int = 50
-    fast_steps: int = 3000
+    fast_steps: int = 20_000  # time-bounded: at 3000 the student was still rising
     # report
     num_keypoints: int = 512
     command: str = ''
@@ -156,7 +158,7 @@ class AdaptConfig:
         if not self.max_minutes > 0 or not self.checkpoint_minutes > 0:
             raise AdaptError('max_minutes and checkpoint_minutes must be > 0')
         for name in ('threads', 'max_scans', 'min_scans', 'max_train_pairs', 'max_eval_pairs',
-                     'guard_pairs', 'featnet_steps', 'batch_size', 'val_triplets',
+                     'max_val_pairs', 'guard_pairs', 'featnet_steps', 'batch_size', 'val_triplets',
                      'skd_steps', 'skd_val_every', 'fast_steps', 'num_keypoints'):  # fmt: skip
             if getattr(self, name) < 1:
                 raise AdaptError(f'{name}={getattr(self, name)}: must be >= 1')
@@ -168,6 +170,9 @@ class AdaptConfig:
                 raise AdaptError(f'{name}={getattr(self, name)}: must be in [0, 1)')
         if not 0 < self.holdout_fraction < 1:
             raise AdaptError(f'holdout_fraction={self.holdout_fraction}: must be in (0, 1)')
+        if not 0 < self.val_fraction < 1 - self.holdout_fraction:
+            raise AdaptError(f'val_fraction={self.val_fraction}: must be in (0, '
+                             f'{1 - self.holdout_fraction:g}) (1 - holdout_fraction)')  # fmt: skip
         low, high = self.pair_distance_m
         if not 0 <= low < high:
             raise AdaptError(f'pair_distance_m={self.pair_distance_m}: need 0 <= min < max')
@@ -193,8 +198,9 @@ class _Data:
     recording: Recording
     odometry: Odometry
     held_out: np.ndarray
+    validation: np.ndarray  # the scans of the validation block
     train_pairs: PairTransforms
-    val_pairs: PairTransforms  # training part, never trained on: choose the 3DFeat-Net
+    val_pairs: PairTransforms  # of the validation block, never trained on: choose the models
     eval_pairs: PairTransforms
 
 
@@ -302,20 +308,24 @@ def _data(config: AdaptConfig, work: Path, pose_file: PoseFile | None) -> _Data:
             f'need {max(config.min_scans, int(np.ceil(config.min_kept_fraction * count)))}'
         )
     held_out = split(recording.stamps_ns, config.holdout_fraction)
-    write_trajectory(recording, odometry, held_out, work)
+    validation = split(recording.stamps_ns, config.holdout_fraction + config.val_fraction)
+    validation &= ~held_out
+    write_trajectory(recording, odometry, held_out, validation, work)
 
     def pairs(scans: np.ndarray, limit: int, seed: int) -> list[tuple[int, int]]:
         return select_pairs(recording, odometry, scans, config.pair_distance_m,
                             config.min_overlap, limit, seed)  # fmt: skip
 
-    trainable = ~held_out & dense_enough(recording, config.pair)
-    train, tail = _pair_transforms(config, work, recording, odometry, (
-        pairs(np.flatnonzero(trainable), config.max_train_pairs, config.seed),
-        pairs(np.flatnonzero(held_out), config.max_eval_pairs, config.seed + 1),
-    ))  # fmt: skip
-    val = {pair: train.pop(pair) for pair in list(train)[::10][:FEATNET_VAL_PAIRS]}
+    trainable = ~held_out & ~validation & dense_enough(recording, config.pair)
+    train, val, tail = _pair_transforms(config, work, recording, odometry, {
+        'train': pairs(np.flatnonzero(trainable), config.max_train_pairs, config.seed),
+        'val': pairs(np.flatnonzero(validation), config.max_val_pairs, config.seed + 2),
+        'tail': pairs(np.flatnonzero(held_out), config.max_eval_pairs, config.seed + 1),
+    })  # fmt: skip
     low, high = config.pair_distance_m
-    for name, found, need in (('training part', train, MIN_SKD_PAIRS), ('held-out tail', tail, 1)):
+    for name, found, need in (('training part', train, MIN_SKD_PAIRS),
+                              ('validation block', val, 1),
+                              ('held-out tail', tail, 1)):  # fmt: skip
         if len(found) < need:
             raise AdaptError(
                 f'{config.input}: the {name} has {len(found)} pairs of scans {low:g}-{high:g} m '
@@ -323,7 +333,7 @@ def _data(config: AdaptConfig, work: Path, pose_file: PoseFile | None) -> _Data:
                 f'too short or too still ({int(trainable.sum())} training scans are dense enough '
                 f'for {config.pair.sample_points}-point samples)'
             )
-    return _Data(recording, odometry, held_out, train, val, tail)
+    return _Data(recording, odometry, held_out, validation, train, val, tail)
 
 
 def _pair_transforms(
@@ -331,9 +341,9 @@ def _pair_transforms(
     work: Path,
     recording: Recording,
     odometry: Odometry,
-    pairs: tuple[list[tuple[int, int]], list[tuple[int, int]]],
-) -> tuple[PairTransforms, PairTransforms]:
-    """Return the training and held-out pairs' transforms (ICP-refined unless told not to).
+    pairs: dict[str, list[tuple[int, int]]],
+) -> tuple[PairTransforms, ...]:
+    """Return the transforms of each set of ``pairs`` (ICP-refined unless told not to).
 
     Kept in ``pairs.npz`` for a resumed run: its SKD cache and checkpoints were made with them,
     so resuming with the other ``refine`` is refused.
@@ -341,6 +351,9 @@ def _pair_transforms(
     path = work / 'pairs.npz'
     if path.is_file():
         with np.load(path) as saved:
+            if any(f'{name}_ij' not in saved for name in pairs):
+                raise AdaptError(f'--resume: {work} was started by an older skd_train adapt '
+                                 '(no validation block): start again with --force')  # fmt: skip
             if bool(saved['refined']) != config.refine:
                 was = 'with' if saved['refined'] else 'without'
                 raise AdaptError(
@@ -352,14 +365,14 @@ def _pair_transforms(
                 dict(
                     zip(map(tuple, saved[f'{name}_ij'].tolist()), saved[f'{name}_T'], strict=True)
                 )
-                for name in ('train', 'tail')
+                for name in pairs
             )
     if config.refine:
-        found = tuple(refine_pairs(recording, odometry.poses, chosen) for chosen in pairs)
+        found = tuple(refine_pairs(recording, odometry.poses, chosen) for chosen in pairs.values())
     else:
-        found = tuple(pair_transforms(odometry.poses, chosen) for chosen in pairs)
+        found = tuple(pair_transforms(odometry.poses, chosen) for chosen in pairs.values())
     arrays = {'refined': np.array(config.refine)}
-    for name, transforms in zip(('train', 'tail'), found, strict=True):
+    for name, transforms in zip(pairs, found, strict=True):
         arrays[f'{name}_ij'] = np.array(list(transforms), dtype=int).reshape(-1, 2)
         arrays[f'{name}_T'] = np.array(list(transforms.values())).reshape(-1, 4, 4)
     np.savez(path, **arrays)
@@ -410,9 +423,9 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
     with _stage('skd_cache', config, work, state) as minutes:
         if minutes is not None:
             deadline = time.monotonic() + 60 * minutes
-            state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs, skd_data,
-                                                 deadline, MIN_SKD_PAIRS,
-                                                 config.rehearsal)  # fmt: skip
+            state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs,
+                                                 data.val_pairs, skd_data, deadline,
+                                                 MIN_SKD_PAIRS, config.rehearsal)  # fmt: skip
     guard = _guard_folder(config, work, work / 'featnet.pt')
     with _stage('skd', config, work, state) as minutes:
         if minutes is not None:
@@ -420,7 +433,7 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
                 init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(work / 'skd'), data=skd_data,
                 max_steps=config.skd_steps, max_minutes=minutes,
                 val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
-                threads=config.threads, guard=str(guard),
+                threads=config.threads, val_k=config.num_keypoints, guard=str(guard),
                 guard_floor=state['featnet_choice']['guard']['skd_floor'],
             ), resume=True)  # fmt: skip
     fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
@@ -434,7 +447,8 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
                 out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
                 max_steps=config.fast_steps, max_minutes=minutes,
                 val_every=min(100, config.fast_steps), seed=config.seed, threads=config.threads,
-                guard=str(guard), guard_floor=state['fast_guard']['floor'],
+                val_k=config.num_keypoints, guard=str(guard),
+                guard_floor=state['fast_guard']['floor'],
             ), resume=True)  # fmt: skip
     return int(state['skd_pairs'])
 
@@ -449,7 +463,10 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
     ``forget_tolerance`` of the shipped SKD on the shipped ones (whose floor SKD's fine-tune
     keeps to, ``guard['skd_floor']``).
     """
-    pairs = eval_pairs(data.recording, data.val_pairs, config.seed + 2)
+    chosen = list(data.val_pairs)
+    chosen = chosen[:: max(1, len(chosen) // FEATNET_VAL_PAIRS)][:FEATNET_VAL_PAIRS]
+    val = {pair: data.val_pairs[pair] for pair in chosen}
+    pairs = eval_pairs(data.recording, val, config.seed + 2)
     candidates = {'shipped': DEFAULT_WEIGHTS, 'fine-tuned': work / 'featnet' / 'featnet.pt'}
     scores = {}
     for name, weights in candidates.items():
@@ -464,7 +481,7 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
     skd = SkdNet.load(DEFAULT_SKD_WEIGHTS)
     guard = {
         name: skd_matching_score(
-            skd, load_pairs(_guard_folder(config, work, weights)), SkdTrainConfig.val_k
+            skd, load_pairs(_guard_folder(config, work, weights)), config.num_keypoints
         )
         for name, weights in candidates.items()
     }
@@ -496,7 +513,7 @@ def _fast_guard(config: AdaptConfig, work: Path, guard: Path) -> dict:
                          ('start', guard)):  # fmt: skip
         pairs = load_pairs(folder)
         add_features(student, pairs)
-        scores[name] = fast_matching_score(student, pairs, FastTrainConfig.val_k)
+        scores[name] = fast_matching_score(student, pairs, config.num_keypoints)
     floor = min((1 - config.forget_tolerance) * scores['shipped'], scores['start'])
     return {'ms': scores, 'floor': floor}
 
@@ -567,6 +584,11 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs
             'scans': int((odometry.kept & data.held_out).sum()),
             'pairs': len(pairs),
         },
+        'validation': {
+            'fraction': config.val_fraction,
+            'scans': int((odometry.kept & data.validation).sum()),
+            'pairs': len(data.val_pairs),
+        },
         'pair_distance_m': list(config.pair_distance_m),
         'train_pairs': len(data.train_pairs),
         'skd_pairs': skd_pairs,
@@ -574,7 +596,6 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs
         'refined_pairs': config.refine,
         'featnet_steps': _last_step(work / 'featnet' / 'log.jsonl'),
         'featnet_choice': state['featnet_choice'],
-        'val_pairs': len(data.val_pairs),
         'fast_step_kept': int(SkdFastNet.load(work / 'skd_fast.pt').metadata['step']),
         'guard': _guard_summary(config, work, state),
         'featnet_sha256': file_sha256(work / 'featnet.pt'),

@@ -12,17 +12,20 @@ Stages, in the order ``skd_ros.train.adapt`` calls them:
    is the fraction of a scan's points (0.25 m grid) within ``fitness_radius_m`` of the previous
    scans placed by their poses (Open3D's ``evaluate_registration``). Scans below
    ``min_fitness`` are dropped; poses are only trusted within runs of kept scans (``segment``).
-3. ``split`` and ``select_pairs``: the first 80 % of the recording's time trains, the last 20 %
-   is held out for the report; pairs are scans of one side and one segment ``min_pair_m`` to
-   ``max_pair_m`` apart whose 1 m occupancy grids overlap by ``min_overlap``; training pairs
-   only of scans ``dense_enough`` for the triplet sampler.
+3. ``split`` and ``select_pairs``: the first 65 % of the recording's time trains, the next
+   15 % validates (the validation block), the last 20 % is held out for the report; pairs
+   are scans of one part and one segment ``min_pair_m`` to ``max_pair_m`` apart whose 1 m
+   occupancy grids overlap by ``min_overlap``; training pairs only of scans ``dense_enough``
+   for the triplet sampler.
 4. ``refine_pairs``: each pair's transform from the poses, refined by point-to-plane ICP
    between its two scans (the odometry drifts over the metres between them); pairs ICP does
    not hold are dropped. ``pair_transforms`` takes the poses as they are (exact poses given).
 5. ``RecordingPairs``: the pairs as the 3DFeat-Net triplet sampler draws them (a
    ``TripletSampler`` with ``sim_fraction`` 1 takes it in place of the simulator), the negative
    the training scan farthest from the anchor; ``write_skd_cache``: the pairs as the cached
-   SKD training pairs of ``skd_ros.train.skd_data`` (same files, same validation split).
+   SKD training pairs of ``skd_ros.train.skd_data`` (same files, same validation split), its
+   validation files the pairs of the validation block (the time just before the tail, never
+   trained on: a model is chosen on places it did not see, as the report judges it).
    Both mix in a ``rehearsal`` share of pairs of the simulated streams the shipped weights
    were trained on (``REHEARSAL_STREAMS``; never the recording's sensor unless the zoo has
    it), so the adapted weights keep what they knew; validation pairs are the recording's.
@@ -427,6 +430,7 @@ def cache_index(k: int) -> int:
 def write_skd_cache(
     recording: Recording,
     pairs: PairTransforms,
+    val_pairs: PairTransforms,
     data: SkdDataConfig,
     deadline: float,
     min_pairs: int,
@@ -434,10 +438,10 @@ def write_skd_cache(
 ) -> int:
     """Cache the SKD pairs (``skd_data``'s files) until ``deadline`` (monotonic seconds).
 
-    A ``rehearsal`` share of the training files holds a simulated pair of the
-    ``REHEARSAL_STREAMS`` instead (validation files: always the recording's). At least
-    ``min_pairs`` are written whatever the time; existing files are kept (resume). Returns the
-    number of pairs in the cache.
+    Training files hold ``pairs`` or, a ``rehearsal`` share of them, a simulated pair of the
+    ``REHEARSAL_STREAMS``; validation files (every fifth, ``cache_index``) hold ``val_pairs``
+    while they last. At least ``min_pairs`` are written whatever the time; existing files are
+    kept (resume). Returns the number of pairs in the cache.
     """
     torch.set_num_threads(data.threads)
     out = cache_dir(data)
@@ -445,11 +449,11 @@ def write_skd_cache(
     pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=data.featnet_weights))
     sources = SIM_SOURCES[REHEARSAL_STREAMS]
     streams = _rehearsal_streams(data.seed, negatives=False) if rehearsal > 0 else []
-    scans = iter(pairs.items())
+    scans, val_scans = iter(pairs.items()), iter(val_pairs.items())
     done = simulated = 0
-    with tqdm(desc='skd cache', unit='pair', total=len(pairs)) as bar:
-        for k in range(2 * len(pairs)):
-            if k >= min_pairs and time.monotonic() > deadline:
+    with tqdm(desc='skd cache', unit='pair', total=len(pairs) + len(val_pairs)) as bar:
+        for k in range(2 * (len(pairs) + len(val_pairs))):
+            if done >= min_pairs and time.monotonic() > deadline:
                 break
             rng = np.random.default_rng([data.seed, 0xADA, k])
             path = out / f'pair_{cache_index(k):05d}.pt'
@@ -461,8 +465,10 @@ def write_skd_cache(
                     origin = f'rehearsal:{sources[stream].world}/{sources[stream].sensor}:{index}'
                     _write_pair(pipeline, (target, source, transform, origin), data, k, rng, path)
             else:
-                (i, j), transform = next(scans, ((-1, -1), None))
+                (i, j), transform = next(val_scans if k % 5 == 4 else scans, ((-1, -1), None))
                 if transform is None:
+                    if k % 5 == 4:  # no validation pairs left: the slot stays empty
+                        continue
                     break
                 bar.update()
                 if not path.is_file():

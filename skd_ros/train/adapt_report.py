@@ -34,7 +34,7 @@ CLASSICAL = 'iss+fpfh'
 
 
 def write_trajectory(recording: Recording, odometry: Odometry, held_out: np.ndarray,
-                     folder: Path) -> None:  # fmt: skip
+                     validation: np.ndarray, folder: Path) -> None:  # fmt: skip
     """Write ``trajectory.tum`` (kept scans) and ``trajectory.png`` into ``folder``."""
     xyz, quat = pose_to_xyz_quat(odometry.poses)
     lines = [
@@ -46,11 +46,11 @@ def write_trajectory(recording: Recording, odometry: Odometry, held_out: np.ndar
     ]
     (folder / 'trajectory.tum').write_text('\n'.join(lines) + '\n')
     fig, ax = plt.subplots(figsize=(5.5, 5.0))
-    train = odometry.kept & ~held_out
-    tail = odometry.kept & held_out
     ax.plot(xyz[:, 0], xyz[:, 1], '-', color='0.7', lw=1)
-    ax.plot(xyz[train, 0], xyz[train, 1], '.', ms=4, label=f'training ({train.sum()} scans)')
-    ax.plot(xyz[tail, 0], xyz[tail, 1], '.', ms=4, label=f'held out ({tail.sum()} scans)')
+    for name, part in (('training', ~held_out & ~validation), ('validation', validation),
+                       ('held out', held_out)):  # fmt: skip
+        part = odometry.kept & part
+        ax.plot(xyz[part, 0], xyz[part, 1], '.', ms=4, label=f'{name} ({part.sum()} scans)')
     dropped = ~odometry.kept
     if dropped.any():
         ax.plot(xyz[dropped, 0], xyz[dropped, 1], 'rx', label=f'dropped ({dropped.sum()})')
@@ -119,7 +119,7 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         f'Held out: the last {held["fraction"]:.0%} of the recording by time, '
         f'{held["scans"]} scans, {held["pairs"]} pairs {summary["pair_distance_m"][0]:g}-'
         f'{summary["pair_distance_m"][1]:g} m apart (source yawed at random, seed '
-        f'{summary["seed"]}); never trained on.',
+        f'{summary["seed"]}); never trained on. {_validation(summary["validation"])}',
         reference_note(summary['poses'], summary['refined_pairs']),
         f'K = {summary["num_keypoints"]} keypoints, {summary["num_candidates"]} candidates, '
         f'RANSAC per the protocol (1 m inliers); success: RTE <= {SUCCESS_RTE_M:g} m and RRE <= '
@@ -148,7 +148,7 @@ def model_card(summary: dict) -> str:
         f'- Scans: {summary["scans"]} read (stride {summary["stride"]}), '
         f'{summary["kept_scans"]} kept by the pose check (fitness >= '
         f'{summary["min_fitness"]:g}), {summary["held_out"]["scans"]} held out (last '
-        f'{summary["held_out"]["fraction"]:.0%} by time)',
+        f'{summary["held_out"]["fraction"]:.0%} by time); {_validation(summary["validation"])}',
         f'- Pairs: {summary["train_pairs"]} training pairs '
         f'{summary["pair_distance_m"][0]:g}-{summary["pair_distance_m"][1]:g} m apart by '
         f'{poses_name(summary["poses"])} ({summary["skd_pairs"]} pairs cached for SKD); '
@@ -209,6 +209,12 @@ def _guard(guard: dict) -> str:
         f'{guard["pairs"]} simulated pairs of new worlds of those streams (never trained '
         f"on) stays within {guard['tolerance']:.0%} of the shipped weights' ({scores})."
     )
+
+
+def _validation(validation: dict) -> str:
+    return (f'Validation: the {validation["scans"]} scans of the {validation["fraction"]:.0%} '
+            f'of the time before the tail, {validation["pairs"]} pairs, never trained on; '
+            'they choose the models.')  # fmt: skip
 
 
 def _rehearsal(share: float) -> str:
