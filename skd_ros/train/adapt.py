@@ -85,7 +85,8 @@ from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_pairs
 from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
-BUDGET = {'featnet': 0.25, 'skd_cache': 0.25, 'skd': 0.4, 'fast': 0.1}
+# SKD learns new places from more pairs; the 3DFeat-Net fine-tune rarely beats the shipped one
+BUDGET = {'featnet': 0.1, 'skd_cache': 0.4, 'skd': 0.4, 'fast': 0.1}
 MIN_SKD_PAIRS = 5  # four training pairs and one validation pair
 FEATNET_VAL_PAIRS = 10  # of the validation pairs, those that choose the 3DFeat-Net
 MIN_FREE_BYTES = 500 * 2**20
@@ -440,9 +441,11 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
                                cache=str(work / 'fast_cache'))  # fmt: skip
     with _stage('fast', config, work, state) as minutes:
         if minutes is not None:
+            start = time.monotonic()
             teach_cached_pairs(cache_dir(skd_data), work / 'skd' / 'skd.pt',
                                fast_cache_dir(fast_data))  # fmt: skip
             state['fast_guard'] = _fast_guard(config, work, guard)
+            minutes = max(minutes - (time.monotonic() - start) / 60, 0.01)  # the last stage
             train_fast(FastTrainConfig(
                 out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
                 max_steps=config.fast_steps, max_minutes=minutes,
@@ -522,15 +525,20 @@ def _fast_guard(config: AdaptConfig, work: Path, guard: Path) -> dict:
 def _stage(name: str, config: AdaptConfig, work: Path, state: dict) -> Iterator[float | None]:
     """Run one stage once: yields its remaining minutes (None when done before); keeps books.
 
-    The minutes it ran are added to the state even when it is interrupted (Ctrl-C), so a
-    resumed run gets what is left of the stage's share of the budget.
+    A stage may run until the budget's shares up to and including its own are spent, so what
+    an earlier stage ran over (its validation, the guard's cache) comes out of the next one and
+    the run keeps to ``max_minutes``. The minutes it ran are added to the state even when it is
+    interrupted (Ctrl-C), so a resumed run gets what is left.
     """
     if name in state['done']:
         yield None
         return
     start = time.monotonic()
+    stages = list(BUDGET)
+    share = sum(BUDGET[stage] for stage in stages[: stages.index(name) + 1])
+    spent = sum(state['minutes'][stage] for stage in stages)
     try:
-        yield max(BUDGET[name] * config.max_minutes - state['minutes'][name], 0.01)
+        yield max(share * config.max_minutes - spent, 0.01)
     finally:
         state['minutes'][name] += (time.monotonic() - start) / 60
         _save_state(work, state)
