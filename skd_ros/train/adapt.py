@@ -412,43 +412,40 @@ def _odometry(
 
 def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
     """Run the four stages (``featnet.pt``: the 3DFeat-Net kept); return the SKD pairs cached."""
-    with _stage('featnet', config, work, state) as minutes:
-        if minutes is not None:
-            _fine_tune(config, work, data, minutes)
+    with _stage('featnet', config, work, state) as deadline:
+        if deadline is not None:
+            _fine_tune(config, work, data, _minutes_until(deadline))
             state['featnet_choice'] = _choose_featnet(config, work, data)
     skd_data = SkdDataConfig(
         featnet_weights=str(work / 'featnet.pt'), cache=str(work / 'skd_cache'),
         num_pairs=MIN_SKD_PAIRS, num_candidates=config.num_candidates, seed=config.seed,
         threads=config.threads,
     )  # fmt: skip
-    with _stage('skd_cache', config, work, state) as minutes:
-        if minutes is not None:
-            deadline = time.monotonic() + 60 * minutes
+    with _stage('skd_cache', config, work, state) as deadline:
+        if deadline is not None:
             state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs,
                                                  data.val_pairs, skd_data, deadline,
                                                  MIN_SKD_PAIRS, config.rehearsal)  # fmt: skip
     guard = _guard_folder(config, work, work / 'featnet.pt')
-    with _stage('skd', config, work, state) as minutes:
-        if minutes is not None:
+    with _stage('skd', config, work, state) as deadline:
+        if deadline is not None:
             train_skd(SkdTrainConfig(
                 init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(work / 'skd'), data=skd_data,
-                max_steps=config.skd_steps, max_minutes=minutes,
+                max_steps=config.skd_steps, max_minutes=_minutes_until(deadline),
                 val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
                 threads=config.threads, val_k=config.num_keypoints, guard=str(guard),
                 guard_floor=state['featnet_choice']['guard']['skd_floor'],
             ), resume=True)  # fmt: skip
     fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
                                cache=str(work / 'fast_cache'))  # fmt: skip
-    with _stage('fast', config, work, state) as minutes:
-        if minutes is not None:
-            start = time.monotonic()
+    with _stage('fast', config, work, state) as deadline:
+        if deadline is not None:
             teach_cached_pairs(cache_dir(skd_data), work / 'skd' / 'skd.pt',
                                fast_cache_dir(fast_data))  # fmt: skip
             state['fast_guard'] = _fast_guard(config, work, guard)
-            minutes = max(minutes - (time.monotonic() - start) / 60, 0.01)  # the last stage
             train_fast(FastTrainConfig(
                 out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
-                max_steps=config.fast_steps, max_minutes=minutes,
+                max_steps=config.fast_steps, max_minutes=_minutes_until(deadline),
                 val_every=min(100, config.fast_steps), seed=config.seed, threads=config.threads,
                 val_k=config.num_keypoints, guard=str(guard),
                 guard_floor=state['fast_guard']['floor'],
@@ -523,11 +520,12 @@ def _fast_guard(config: AdaptConfig, work: Path, guard: Path) -> dict:
 
 @contextmanager
 def _stage(name: str, config: AdaptConfig, work: Path, state: dict) -> Iterator[float | None]:
-    """Run one stage once: yields its remaining minutes (None when done before); keeps books.
+    """Run one stage once: yields its deadline (monotonic s; None when done before); keeps books.
 
     A stage may run until the budget's shares up to and including its own are spent, so what
-    an earlier stage ran over (its validation, the guard's cache) comes out of the next one and
-    the run keeps to ``max_minutes``. The minutes it ran are added to the state even when it is
+    an earlier stage ran over (its validation, the guard's cache) comes out of the next one,
+    what a stage does before its loop comes out of the loop, and the run keeps to
+    ``max_minutes``. The minutes it ran are added to the state even when it is
     interrupted (Ctrl-C), so a resumed run gets what is left.
     """
     if name in state['done']:
@@ -538,12 +536,17 @@ def _stage(name: str, config: AdaptConfig, work: Path, state: dict) -> Iterator[
     share = sum(BUDGET[stage] for stage in stages[: stages.index(name) + 1])
     spent = sum(state['minutes'][stage] for stage in stages)
     try:
-        yield max(share * config.max_minutes - spent, 0.01)
+        yield start + 60 * max(share * config.max_minutes - spent, 0.01)
     finally:
         state['minutes'][name] += (time.monotonic() - start) / 60
         _save_state(work, state)
     state['done'].append(name)
     _save_state(work, state)
+
+
+def _minutes_until(deadline: float) -> float:
+    """Minutes from now to ``deadline`` (at least 0.01: a loop gets one step)."""
+    return max((deadline - time.monotonic()) / 60, 0.01)
 
 
 def _fine_tune(config: AdaptConfig, work: Path, data: _Data, minutes: float) -> None:

@@ -485,15 +485,16 @@ def write_guard_cache(data: SkdDataConfig, out: Path, count: int) -> Path:
     Described by ``data.featnet_weights`` in ``write_skd_cache``'s format (with the clouds, for
     the student); never trained on. Existing files are kept (resume).
     """
+    missing = [k for k in range(count) if not (out / f'pair_{k:05d}.pt').is_file()]
+    if not missing:  # cached: asked again by each stage
+        return out
     torch.set_num_threads(data.threads)
     out.mkdir(parents=True, exist_ok=True)
     pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=data.featnet_weights))
     sources = SIM_SOURCES[REHEARSAL_STREAMS]
     streams = _rehearsal_streams(data.seed + GUARD_SEED, negatives=False)
-    for k in tqdm(range(count), desc='forgetting guard', unit='pair'):
+    for k in tqdm(missing, desc='forgetting guard', unit='pair'):
         path = out / f'pair_{k:05d}.pt'
-        if path.is_file():
-            continue
         rng = np.random.default_rng([data.seed, GUARD_SEED, k])
         index, stream = divmod(k, len(streams))
         target, source, transform = sim_pair(streams[stream], index, rng)

@@ -17,7 +17,6 @@ kitti00 is never read.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,7 +30,13 @@ from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
 from skd_ros.train.skd_data import load_cache, load_pairs
-from skd_ros.train.skd_loop import balanced_bce, correspondence_labels, matching_score
+from skd_ros.train.skd_loop import (
+    balanced_bce,
+    correspondence_labels,
+    keeps,
+    matching_score,
+    validation_scores,
+)
 
 
 @dataclass(frozen=True)
@@ -121,10 +126,8 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     log.write(json.dumps(info) + '\n')
 
     def validate() -> dict[str, float]:
-        scores = {'val_ms': fast_matching_score(net, val, cfg.val_k)}
-        if guard:
-            scores['guard_ms'] = fast_matching_score(net, guard, cfg.val_k)
-        return scores
+        return validation_scores(lambda pairs: fast_matching_score(net, pairs, cfg.val_k),
+                                 val, guard)  # fmt: skip
 
     if cfg.init_weights is not None and step == 0:  # the start is a candidate too
         scores = validate()
@@ -149,7 +152,7 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         if step % cfg.val_every == 0 or step == cfg.max_steps:
             scores = validate()
             record.update(scores)
-            if scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= cfg.guard_floor:
+            if keeps(scores, best, cfg.guard_floor):
                 best = scores['val_ms']
                 net.save(out / 'skd_fast.pt', **shas, step=step, **scores, **info)
             save_training(ckpt_path, {'net': net}, opt, generator, step, best)

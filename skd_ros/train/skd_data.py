@@ -177,23 +177,23 @@ def build_cache(
     return out
 
 
-def load_pairs(folder: Path) -> list[dict]:
-    """Every cached pair of a folder, in index order (no split: e.g. the forgetting guard's)."""
+def _cached(folder: Path, hint: str = '') -> list[tuple[int, dict]]:
+    """(file index, pair) of every cached pair of a folder, in index order."""
     files = sorted(Path(folder).glob('pair_*.pt'))
     if not files:
-        raise FileNotFoundError(f'{folder}: no cached pairs')
-    return [torch.load(path, weights_only=True) for path in files]
+        raise FileNotFoundError(f'{folder}: no cached pairs{hint}')
+    return [(int(path.stem.split('_')[1]), torch.load(path, weights_only=True)) for path in files]
+
+
+def load_pairs(folder: Path) -> list[dict]:
+    """Every cached pair of a folder, in index order (no split: e.g. the forgetting guard's)."""
+    return [blob for _, blob in _cached(folder)]
 
 
 def load_cache(folder: Path) -> tuple[list[dict], list[dict]]:
     """(train pairs, validation pairs) of a cache folder, in index order."""
-    files = sorted(Path(folder).glob('pair_*.pt'))
-    if not files:
-        raise FileNotFoundError(f'{folder}: no cached pairs (run skd_train skd --build-cache)')
     train, val = [], []
-    for path in files:
-        index = int(path.stem.split('_')[1])
-        blob = torch.load(path, weights_only=True)
+    for index, blob in _cached(folder, ' (run skd_train skd --build-cache)'):
         (val if index % VAL_EVERY >= VAL_EVERY - 2 else train).append(blob)
     return train, val
 

@@ -129,6 +129,21 @@ def choose_layer(val: list[dict], k: int) -> dict[int, float]:
     }
 
 
+def validation_scores(
+    score: Callable[[list[dict]], float], val: list[dict], guard: list[dict]
+) -> dict[str, float]:
+    """``val_ms``: ``score`` of the validation pairs; ``guard_ms`` of the guard's, if any."""
+    scores = {'val_ms': score(val)}
+    if guard:
+        scores['guard_ms'] = score(guard)
+    return scores
+
+
+def keeps(scores: dict[str, float], best: float, guard_floor: float) -> bool:
+    """Whether a checkpoint beats ``best`` on validation and holds the guard's floor."""
+    return scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= guard_floor
+
+
 def skd_matching_score(net: SkdNet, pairs: list[dict], k: int) -> float:
     """``matching_score`` of ``net``'s top ``k`` on cached pairs (eval mode, no gradients)."""
     net.eval()
@@ -186,10 +201,8 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     log.write(json.dumps(info) + '\n')
 
     def validate() -> dict[str, float]:
-        scores = {'val_ms': skd_matching_score(net, val, cfg.val_k)}
-        if guard:
-            scores['guard_ms'] = skd_matching_score(net, guard, cfg.val_k)
-        return scores
+        return validation_scores(lambda pairs: skd_matching_score(net, pairs, cfg.val_k),
+                                 val, guard)  # fmt: skip
 
     if cfg.init_weights is not None and step == 0:  # the start is a candidate too
         scores = validate()
@@ -218,7 +231,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         if step % cfg.val_every == 0 or step == cfg.max_steps:
             scores = validate()
             record.update(scores)
-            if scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= cfg.guard_floor:
+            if keeps(scores, best, cfg.guard_floor):
                 best = scores['val_ms']
                 net.save(out / 'skd.pt', sha, step=step, seed=cfg.seed, **scores, **info)
             save_training(ckpt_path, {'net': net}, opt, generator, step, best)
