@@ -6,6 +6,7 @@ the project's readers; training runs real steps (few, on small clouds: TINY).
 """
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -23,8 +24,14 @@ from skd_ros.registration import pose_errors
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
 from skd_ros.train import adapt, adapt_data
-from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache, load_pairs
-from skd_ros.train.skd_loop import SkdTrainConfig, train_skd
+from skd_ros.train.skd_data import (
+    REHEARSAL_ORIGIN,
+    SkdDataConfig,
+    cache_dir,
+    load_cache,
+    load_pairs,
+)
+from skd_ros.train.skd_loop import SkdTrainConfig, draw_weights, train_skd
 
 TINY = ['--max-minutes', '1', '--pair-distance', '0.3', '10', '--max-eval-pairs', '2',
         '--featnet-steps', '2', '--skd-steps', '5', '--fast-steps', '5',
@@ -295,26 +302,35 @@ def test_refine_pairs_undoes_odometry_drift(walk):
         assert error.rre_deg < 0.5 and error.rte_m < 0.05, (i, j, error)
 
 
-def test_skd_cache_rehearses_the_shipped_streams(walk, tmp_path):
-    """A share of the training files are simulated zoo pairs; validation files stay the walk's."""
+def test_skd_cache_describes_each_scan_once_and_rehearses_the_shipped_streams(walk, tmp_path):
+    """Pairs name their scans (one file each, shared once loaded); then the simulated pairs.
+
+    Validation files stay the walk's; the rehearsal pairs are drawn at SKD's rate.
+    """
     recording = adapt_data.read_recording(walk, None, 1000)
     with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
         truth = np.linalg.inv(dataset.poses[0]) @ dataset.poses
-    pairs = adapt_data.pair_transforms(truth, [(i, i + 8) for i in range(0, 30, 3)])
-    validation = adapt_data.pair_transforms(truth, [(30, 38)])
+    pairs = adapt_data.pair_transforms(truth, [(i, i + 6) for i in range(0, 30, 3)])
+    validation = adapt_data.pair_transforms(truth, [(35, 39)])
     data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path),
                          num_candidates=128, threads=1)  # fmt: skip
-    written = adapt_data.write_skd_cache(recording, pairs, validation, data, 0.0, 10, 0.5)
-    assert written == 10, 'one validation pair: its second slot (k = 9) stays empty'
-    train, val = load_cache(cache_dir(data))
+    written = adapt_data.write_skd_cache(recording, pairs, validation, data, math.inf, 10, 3)
+    assert written == 10 + 1 + 3
+    folder = cache_dir(data)
+    assert len(list(folder.glob('scan_*.pt'))) == 12 + 2, 'scans 0, 3, ..., 33 and 35, 39'
+    train, val = load_cache(folder)
     origins = [p['origin'] for p in train]
-    assert any(o.startswith('rehearsal:') for o in origins), origins
-    assert any(o.startswith(walk) for o in origins), origins
-    assert not any(o.endswith(':30-38') for o in origins)
-    assert [p['origin'] for p in val] == [f'{walk}:30-38'], 'the validation block only'
+    assert origins[:10] == [f'{walk}:{i}-{i + 6}' for i in range(0, 30, 3)]
+    assert all(o.startswith(REHEARSAL_ORIGIN) for o in origins[10:]) and len(origins) == 13
+    assert train[0]['source'] is train[2]['target'], 'scan 6: one cloud for its two pairs'
+    assert [p['origin'] for p in val] == [f'{walk}:35-39'], 'the validation block only'
     for blob in train + val:  # the clouds the student's features need are kept
         cloud = blob['source']
         assert torch.equal(cloud['cloud'][cloud['candidates']], cloud['xyz'])
+    weights = draw_weights(train, 0.2)
+    assert torch.allclose(weights[10:].sum(), torch.tensor(0.2)) and len(weights) == 13
+    assert torch.allclose(weights.sum(), torch.tensor(1.0))
+    assert draw_weights(train, 0.0) is None and draw_weights(train[:10], 0.2) is None
 
 
 def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):

@@ -312,7 +312,7 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
         '--rehearsal',
         type=float,
         default=d.rehearsal,
-        help="share of training pairs from the shipped weights' simulated streams (forgetting)",
+        help="share of training draws from the shipped weights' simulated streams (forgetting)",
     )
     ap.add_argument('--fast-steps', type=int, default=d.fast_steps, help='step cap (skd_fast)')
     ap.add_argument(

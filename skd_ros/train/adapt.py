@@ -85,8 +85,9 @@ from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_pairs
 from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
-# SKD learns new places from more pairs; the 3DFeat-Net fine-tune rarely beats the shipped one
-BUDGET = {'featnet': 0.1, 'skd_cache': 0.4, 'skd': 0.4, 'fast': 0.1}
+# SKD learns new places from more pairs and steps; the 3DFeat-Net fine-tune rarely beats the
+# shipped one; the SKD cache costs one 3DFeat-Net pass per scan (~2 min for 300 VLP-16 scans)
+BUDGET = {'featnet': 0.1, 'skd_cache': 0.2, 'skd': 0.55, 'fast': 0.15}
 MIN_SKD_PAIRS = 5  # four training pairs and one validation pair
 FEATNET_VAL_PAIRS = 10  # of the validation pairs, those that choose the 3DFeat-Net
 MIN_FREE_BYTES = 500 * 2**20
@@ -125,7 +126,8 @@ class AdaptConfig:
     max_train_pairs: int = 2000
     max_eval_pairs: int = 40
     max_val_pairs: int = 100
-    rehearsal: float = 0.2  # share of training pairs from the shipped weights' simulated streams
+    rehearsal: float = 0.2  # share of training draws from the shipped weights' simulated streams
+    skd_rehearsal_pairs: int = 40  # the simulated pairs SKD's cache holds for those draws
     guard_pairs: int = 24  # simulated pairs of the forgetting guard (write_guard_cache)
     forget_tolerance: float = 0.05  # the most a kept model may lose on them vs the shipped
     # 3DFeat-Net fine-tuning (the shipped model's loss terms; stage 2 from the start)
@@ -139,7 +141,9 @@ class AdaptConfig:
     )
     # SKD
     num_candidates: int = 4096
-    skd_steps: int = 4000
+    skd_lr: float = 1e-3  # Phi's
+    skd_context_lr: float = 1e-4  # the context network's
+    skd_steps: int = 10_000  # time-bounded
     skd_val_every: int = 50
     fast_steps: int = 20_000  # time-bounded: at 3000 the student was still rising
     # report
@@ -158,6 +162,9 @@ class AdaptConfig:
             raise AdaptError(f'--poses {self.poses}: no such file')
         if not self.max_minutes > 0 or not self.checkpoint_minutes > 0:
             raise AdaptError('max_minutes and checkpoint_minutes must be > 0')
+        for name in ('featnet_lr', 'skd_lr', 'skd_context_lr'):
+            if not getattr(self, name) > 0:
+                raise AdaptError(f'{name}={getattr(self, name)}: must be > 0')
         for name in ('threads', 'max_scans', 'min_scans', 'max_train_pairs', 'max_eval_pairs',
                      'max_val_pairs', 'guard_pairs', 'featnet_steps', 'batch_size', 'val_triplets',
                      'skd_steps', 'skd_val_every', 'fast_steps', 'num_keypoints'):  # fmt: skip
@@ -179,6 +186,8 @@ class AdaptConfig:
             raise AdaptError(f'pair_distance_m={self.pair_distance_m}: need 0 <= min < max')
         if self.pair.sim_fraction != 1.0:
             raise AdaptError('pair.sim_fraction must be 1: every triplet comes from the pairs')
+        if self.skd_rehearsal_pairs < 0:
+            raise AdaptError(f'skd_rehearsal_pairs={self.skd_rehearsal_pairs}: must be >= 0')
         if self.num_candidates < 64:
             raise AdaptError(f'num_candidates={self.num_candidates}: must be >= 64')
         return self
@@ -423,9 +432,10 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
     )  # fmt: skip
     with _stage('skd_cache', config, work, state) as deadline:
         if deadline is not None:
+            rehearsal = config.skd_rehearsal_pairs if config.rehearsal > 0 else 0
             state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs,
                                                  data.val_pairs, skd_data, deadline,
-                                                 MIN_SKD_PAIRS, config.rehearsal)  # fmt: skip
+                                                 MIN_SKD_PAIRS, rehearsal)  # fmt: skip
     guard = _guard_folder(config, work, work / 'featnet.pt')
     with _stage('skd', config, work, state) as deadline:
         if deadline is not None:
@@ -435,6 +445,7 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
                 val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
                 threads=config.threads, val_k=config.num_keypoints, guard=str(guard),
                 guard_floor=state['featnet_choice']['guard']['skd_floor'],
+                rehearsal=config.rehearsal, lr=config.skd_lr, context_lr=config.skd_context_lr,
             ), resume=True)  # fmt: skip
     fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
                                cache=str(work / 'fast_cache'))  # fmt: skip

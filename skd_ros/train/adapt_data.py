@@ -23,12 +23,13 @@ Stages, in the order ``skd_ros.train.adapt`` calls them:
 5. ``RecordingPairs``: the pairs as the 3DFeat-Net triplet sampler draws them (a
    ``TripletSampler`` with ``sim_fraction`` 1 takes it in place of the simulator), the negative
    the training scan farthest from the anchor; ``write_skd_cache``: the pairs as the cached
-   SKD training pairs of ``skd_ros.train.skd_data`` (same files, same validation split), its
-   validation files the pairs of the validation block (the time just before the tail, never
-   trained on: a model is chosen on places it did not see, as the report judges it).
-   Both mix in a ``rehearsal`` share of pairs of the simulated streams the shipped weights
-   were trained on (``REHEARSAL_STREAMS``; never the recording's sensor unless the zoo has
-   it), so the adapted weights keep what they knew; validation pairs are the recording's.
+   SKD training pairs of ``skd_ros.train.skd_data`` (same files, same validation split; each
+   scan described once), its validation files the pairs of the validation block (the time
+   just before the tail, never trained on: a model is chosen on places it did not see, as the
+   report judges it). Both draw a ``rehearsal`` share of pairs of the simulated streams the
+   shipped weights were trained on (``REHEARSAL_STREAMS``; never the recording's sensor unless
+   the zoo has it), so the adapted weights keep what they knew; validation pairs are the
+   recording's.
 6. ``write_guard_cache``: pairs of new worlds of those streams, never trained on, the
    forgetting guard's: a stage keeps a tuned model only while it scores on them within
    ``forget_tolerance`` of the shipped weights (``skd_ros.train.adapt``).
@@ -53,7 +54,14 @@ from skd_ros.kiss import KissError, KissIcpConfig, kiss_icp_poses
 from skd_ros.nn.ops import voxel_downsample
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.data import SIM_SOURCES, PairConfig
-from skd_ros.train.skd_data import VAL_EVERY, SkdDataConfig, cache_dir, describe_cloud, sim_pair
+from skd_ros.train.skd_data import (
+    REHEARSAL_ORIGIN,
+    VAL_EVERY,
+    SkdDataConfig,
+    cache_dir,
+    describe_cloud,
+    sim_pair,
+)
 
 FITNESS_VOXEL_M = 0.25
 OVERLAP_CELL_M = 1.0
@@ -434,48 +442,69 @@ def write_skd_cache(
     data: SkdDataConfig,
     deadline: float,
     min_pairs: int,
-    rehearsal: float = 0.0,
+    rehearsal_pairs: int = 0,
 ) -> int:
     """Cache the SKD pairs (``skd_data``'s files) until ``deadline`` (monotonic seconds).
 
-    Training files hold ``pairs`` or, a ``rehearsal`` share of them, a simulated pair of the
-    ``REHEARSAL_STREAMS``; validation files (every fifth, ``cache_index``) hold ``val_pairs``
-    while they last. At least ``min_pairs`` are written whatever the time; existing files are
-    kept (resume). Returns the number of pairs in the cache.
+    Each scan is described once (``scan_NNNNN.pt``, its index in the recording) and a pair's
+    file names its two scans, so the cost is the scans' (a 300-scan walk: ~2000 pairs of ~250
+    scans, one 3DFeat-Net pass each), not the pairs'. Training files hold ``pairs``, then
+    ``rehearsal_pairs`` simulated pairs of the ``REHEARSAL_STREAMS`` (origin
+    ``REHEARSAL_ORIGIN``: SKD draws them at its ``rehearsal`` rate); validation files (every
+    fifth, ``cache_index``) hold ``val_pairs`` while they last. At least ``min_pairs`` are
+    written whatever the time; existing files are kept (resume). Returns the pairs cached.
     """
     torch.set_num_threads(data.threads)
     out = cache_dir(data)
     out.mkdir(parents=True, exist_ok=True)
     pipeline = Pipeline(PipelineConfig(detector='random', featnet_weights=data.featnet_weights))
-    sources = SIM_SOURCES[REHEARSAL_STREAMS]
-    streams = _rehearsal_streams(data.seed, negatives=False) if rehearsal > 0 else []
+
+    def scan(n: int) -> str:
+        name = f'scan_{n:05d}'
+        if not (out / f'{name}.pt').is_file():
+            blob = describe_cloud(pipeline, pipeline.model, recording.scans[n], data, n, True)
+            _save(blob, out / f'{name}.pt')
+        return name
+
+    def running() -> bool:
+        return done < min_pairs or time.monotonic() <= deadline
+
     scans, val_scans = iter(pairs.items()), iter(val_pairs.items())
-    done = simulated = 0
-    with tqdm(desc='skd cache', unit='pair', total=len(pairs) + len(val_pairs)) as bar:
-        for k in range(2 * (len(pairs) + len(val_pairs))):
-            if done >= min_pairs and time.monotonic() > deadline:
+    done = k = 0
+    total = len(pairs) + len(val_pairs) + rehearsal_pairs
+    with tqdm(desc='skd cache', unit='pair', total=total) as bar:
+        while running():
+            (i, j), transform = next(val_scans if k % 5 == 4 else scans, ((-1, -1), None))
+            k += 1
+            if transform is None:
+                if k % 5 == 0:  # no validation pairs left: the slot stays empty
+                    continue
                 break
-            rng = np.random.default_rng([data.seed, 0xADA, k])
-            path = out / f'pair_{cache_index(k):05d}.pt'
-            if k % 5 != 4 and rng.random() < rehearsal:  # k % 5 == 4: validation (cache_index)
-                index, stream = divmod(simulated, len(streams))
-                simulated += 1
-                if not path.is_file():
-                    target, source, transform = sim_pair(streams[stream], index, rng)
-                    origin = f'rehearsal:{sources[stream].world}/{sources[stream].sensor}:{index}'
-                    _write_pair(pipeline, (target, source, transform, origin), data, k, rng, path)
-            else:
-                (i, j), transform = next(val_scans if k % 5 == 4 else scans, ((-1, -1), None))
-                if transform is None:
-                    if k % 5 == 4:  # no validation pairs left: the slot stays empty
-                        continue
-                    break
-                bar.update()
-                if not path.is_file():
-                    scan_pair = (recording.scans[i], recording.scans[j], transform,
-                                 f'{recording.source}:{i}-{j}')  # fmt: skip
-                    _write_pair(pipeline, scan_pair, data, k, rng, path)
+            path = out / f'pair_{cache_index(k - 1):05d}.pt'
+            if not path.is_file():
+                origin = f'{recording.source}:{i}-{j}'
+                _save({'target': scan(i), 'source': scan(j), 'origin': origin,
+                       'T_target_source': torch.from_numpy(transform).float()}, path)  # fmt: skip
             done += 1
+            bar.update()
+        k -= 1  # the slot the recording's pairs ran out at
+        sources = SIM_SOURCES[REHEARSAL_STREAMS]
+        streams = _rehearsal_streams(data.seed, negatives=False) if rehearsal_pairs else []
+        for r in range(rehearsal_pairs):
+            if not running():
+                break
+            k += k % 5 == 4  # a validation slot: skip it
+            path = out / f'pair_{cache_index(k):05d}.pt'
+            if not path.is_file():
+                rng = np.random.default_rng([data.seed, 0xADA, k])
+                index, stream = divmod(r, len(streams))
+                target, source, transform = sim_pair(streams[stream], index, rng)
+                origin = f'{REHEARSAL_ORIGIN}{sources[stream].world}/{sources[stream].sensor}'
+                _write_pair(pipeline, (target, source, transform, f'{origin}:{index}'), data, k,
+                            rng, path)  # fmt: skip
+            k += 1
+            done += 1
+            bar.update()
     return done
 
 
@@ -515,5 +544,10 @@ def _write_pair(pipeline, pair, data, k: int, rng: np.random.Generator, path: Pa
         'T_target_source': torch.from_numpy(transform @ yaw.T).float(),
         'origin': origin,
     }
+    _save(blob, path)
+
+
+def _save(blob: dict, path: Path) -> None:
+    """Write ``blob`` to ``path`` whole or not at all (a killed run leaves no half file)."""
     torch.save(blob, path.with_name(path.name + '.tmp'))
     path.with_name(path.name + '.tmp').replace(path)

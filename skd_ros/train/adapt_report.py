@@ -220,7 +220,7 @@ def _validation(validation: dict) -> str:
 def _rehearsal(share: float) -> str:
     if share == 0:
         return 'no rehearsal pairs'
-    return (f'about {share:.0%} of the training pairs are rehearsal pairs of the simulated '
+    return (f'about {share:.0%} of the training draws are rehearsal pairs of the simulated '
             'streams the shipped weights trained on (against forgetting)')  # fmt: skip
 
 

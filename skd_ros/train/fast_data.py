@@ -91,22 +91,29 @@ def teach_cached_pairs(skd_cache: Path, skd_weights: Path, out: Path) -> int:
 
     ``skd_train adapt`` caches its recording's pairs for SKD with the clouds
     (``describe_cloud(keep_cloud=True)``); SKD's logits come from the cached candidates
-    without a new 3DFeat-Net pass. Same file names, so the same validation split. Returns the
-    number of pairs written.
+    without a new 3DFeat-Net pass. Same file names (pairs and the scan files they name), so
+    the same validation split. Returns the number of pairs written.
     """
     net = SkdNet.load(skd_weights)
     layer = net.config.layer
+
+    def teach(cloud: dict) -> dict:
+        with torch.no_grad():
+            logits = net(cloud['xyz'][None], cloud['score'][layer - 1][None],
+                         cloud['descriptor'][None])[0]  # fmt: skip
+        taught = {key: cloud[key] for key in ('cloud', 'candidates', 'xyz', 'descriptor')}
+        return {**taught, 'teacher': logits.float()}
+
     out.mkdir(parents=True, exist_ok=True)
-    files = sorted(Path(skd_cache).glob('pair_*.pt'))
-    for path in tqdm(files, desc='skd_fast teacher', unit='pair'):
+    files = sorted(Path(skd_cache).glob('*.pt'))
+    for path in tqdm(files, desc='skd_fast teacher', unit='file'):
         blob = torch.load(path, weights_only=True)
-        for side in ('target', 'source'):
-            cloud = blob[side]
-            with torch.no_grad():
-                logits = net(cloud['xyz'][None], cloud['score'][layer - 1][None],
-                             cloud['descriptor'][None])[0]  # fmt: skip
-            blob[side] = {key: cloud[key] for key in ('cloud', 'candidates', 'xyz', 'descriptor')}
-            blob[side]['teacher'] = logits.float()
+        if path.name.startswith('scan_'):
+            blob = teach(blob)
+        else:  # a pair: its clouds, or the names of its scans
+            for side in ('target', 'source'):
+                if isinstance(blob[side], dict):
+                    blob[side] = teach(blob[side])
         torch.save(blob, out / (path.name + '.tmp'))
         (out / (path.name + '.tmp')).replace(out / path.name)
-    return len(files)
+    return sum(path.name.startswith('pair_') for path in files)

@@ -71,13 +71,13 @@ def _stack(pairs: list[dict], key: str) -> torch.Tensor:
 
 
 def add_features(net: SkdFastNet, pairs: list[dict]) -> None:
-    """Compute the student's input of each cached cloud (``features``) from its cloud."""
-    for pair in pairs:
-        for side in ('target', 'source'):
-            cloud = pair[side]
-            cloud['features'] = shape_features(
-                cloud['cloud'], net.config.scales, cloud['candidates']
-            )
+    """Compute the student's input of each cached cloud (``features``) from its cloud.
+
+    A cloud shared by several pairs (a recorded scan, ``skd_data``) is computed once.
+    """
+    clouds = {id(pair[side]): pair[side] for pair in pairs for side in ('target', 'source')}
+    for cloud in clouds.values():
+        cloud['features'] = shape_features(cloud['cloud'], net.config.scales, cloud['candidates'])
 
 
 def fast_matching_score(net: SkdFastNet, pairs: list[dict], k: int) -> float:

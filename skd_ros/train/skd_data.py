@@ -8,7 +8,9 @@ roll/pitch), 80 %-resampled, jittered copy) or simulated (odd ``i``: the
 ``SIM_SOURCES[sim_sources]`` streams in turn, source rotated by a random yaw). Both clouds
 go through ``Pipeline.preprocess`` (0.2 m voxel grid) and ``num_candidates`` candidates are drawn
 as the detectors draw them. Pairs with ``i % VAL_EVERY >= VAL_EVERY - 2`` (one real, one
-simulated in each block) are validation pairs.
+simulated in each block) are validation pairs. ``skd_train adapt`` writes the same files for
+the pairs of a recording, whose clouds are the names of scan files of the folder (each scan
+described once, however many pairs it is in; ``load_cache`` shares them).
 kitti00 is never read here.
 """
 
@@ -29,6 +31,7 @@ from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.data import SIM_SOURCES, load_real_scans
 
 VAL_EVERY = 10
+REHEARSAL_ORIGIN = 'rehearsal:'  # origin prefix of a rehearsal pair (skd_train adapt)
 
 
 @dataclass(frozen=True)
@@ -178,11 +181,30 @@ def build_cache(
 
 
 def _cached(folder: Path, hint: str = '') -> list[tuple[int, dict]]:
-    """(file index, pair) of every cached pair of a folder, in index order."""
-    files = sorted(Path(folder).glob('pair_*.pt'))
+    """(file index, pair) of every cached pair of a folder, in index order.
+
+    A pair's cloud is its dict, or the name of a scan file of the folder (``scan_NNNNN``:
+    a recorded scan described once for all the pairs it is in, shared by them here).
+    """
+    folder = Path(folder)
+    files = sorted(folder.glob('pair_*.pt'))
     if not files:
         raise FileNotFoundError(f'{folder}: no cached pairs{hint}')
-    return [(int(path.stem.split('_')[1]), torch.load(path, weights_only=True)) for path in files]
+    scans: dict[str, dict] = {}
+
+    def cloud(side: dict | str) -> dict:
+        if isinstance(side, dict):
+            return side
+        if side not in scans:
+            scans[side] = torch.load(folder / f'{side}.pt', weights_only=True)
+        return scans[side]
+
+    pairs = []
+    for path in files:
+        blob = torch.load(path, weights_only=True)
+        blob['target'], blob['source'] = cloud(blob['target']), cloud(blob['source'])
+        pairs.append((int(path.stem.split('_')[1]), blob))
+    return pairs
 
 
 def load_pairs(folder: Path) -> list[dict]:

@@ -14,6 +14,8 @@ starts from a trained SKD instead of a pretrained context (its PCA, context, Phi
 step so that a fine-tune that never beats it keeps it. With a ``guard`` (cached pairs of
 what the start was trained on, never trained on here) a better checkpoint is kept only while
 its matching score on them stays at least ``guard_floor``: a fine-tune must not forget.
+``rehearsal`` is the share of steps that draw one of the cache's rehearsal pairs, whatever
+their number (``draw_weights``).
 """
 
 from __future__ import annotations
@@ -34,7 +36,13 @@ from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.context_loop import random_yaw
-from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache, load_pairs
+from skd_ros.train.skd_data import (
+    REHEARSAL_ORIGIN,
+    SkdDataConfig,
+    cache_dir,
+    load_cache,
+    load_pairs,
+)
 
 
 @dataclass(frozen=True)
@@ -60,10 +68,13 @@ class SkdTrainConfig:
     val_k: int = 256
     guard: str | None = None  # folder of cached pairs a kept checkpoint must not forget
     guard_floor: float = 0.0  # the least matching score on them a kept checkpoint may have
+    rehearsal: float = 0.0  # share of steps drawing a rehearsal pair (REHEARSAL_ORIGIN), if any
     seed: int = 0
     threads: int = 2
 
     def __post_init__(self) -> None:
+        if not 0 <= self.rehearsal < 1:
+            raise ValueError(f'SkdTrainConfig.rehearsal must be in [0, 1): {self.rehearsal}')
         if self.layer not in (0, *LAYERS):
             raise ValueError(f'SkdTrainConfig.layer must be 0 (auto) or in {LAYERS}: {self.layer}')
         if self.radius_m <= 0 or self.val_k < 1:
@@ -80,14 +91,28 @@ def correspondence_labels(
     """Boolean keypoint labels (target (Mt,), source (Ms,)) conditioned on the descriptor."""
     target, source = pair['target'], pair['source']
     warped = _warp(source['xyz'], pair['T_target_source'])
-    similarity = target['descriptor'] @ source['descriptor'].T
-    nn_ts, nn_st = similarity.argmax(dim=1), similarity.argmax(dim=0)
+    # each direction its own product: a row argmax is ~2x faster than a column one
+    nn_ts = (target['descriptor'] @ source['descriptor'].T).argmax(dim=1)
+    nn_st = (source['descriptor'] @ target['descriptor'].T).argmax(dim=1)
     label_t = (target['xyz'] - warped[nn_ts]).norm(dim=1) < radius_m
     label_s = (warped - target['xyz'][nn_st]).norm(dim=1) < radius_m
     if mutual:
         label_t &= nn_st[nn_ts] == torch.arange(len(nn_ts))
         label_s &= nn_ts[nn_st] == torch.arange(len(nn_st))
     return label_t, label_s
+
+
+def draw_weights(pairs: list[dict], rehearsal: float) -> torch.Tensor | None:
+    """Weights that draw rehearsal pairs at the rate ``rehearsal``; None: uniform draws.
+
+    ``skd_train adapt`` caches a few dozen simulated pairs beside a recording's thousands
+    (each costs two 3DFeat-Net passes, a recorded scan one for all its pairs).
+    """
+    simulated = torch.tensor([pair['origin'].startswith(REHEARSAL_ORIGIN) for pair in pairs])
+    if rehearsal == 0 or simulated.all() or not simulated.any():
+        return None
+    share = torch.where(simulated, rehearsal, 1 - rehearsal)
+    return share / torch.where(simulated, simulated.sum(), (~simulated).sum())
 
 
 def balanced_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -180,6 +205,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     labels = [correspondence_labels(p, cfg.radius_m, cfg.mutual) for p in train]
     positive = sum(int(a.sum() + b.sum()) for a, b in labels)
     total = sum(len(a) + len(b) for a, b in labels)
+    weights = draw_weights(train, cfg.rehearsal)
     generator = torch.Generator().manual_seed(cfg.seed)
     step, best = 0, -1.0
     ckpt_path = out / 'checkpoint.pt'
@@ -189,6 +215,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         'layer': layer,
         'layer_sweep_val_ms': sweep,
         'train_pairs': len(train),
+        'rehearsal_pairs': sum(p['origin'].startswith(REHEARSAL_ORIGIN) for p in train),
         'val_pairs': len(val),
         'num_candidates': cfg.data.num_candidates,
         'sim_sources': cfg.data.sim_sources,
@@ -212,7 +239,10 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
-        n = int(torch.randint(len(train), (1,), generator=generator))
+        if weights is None:
+            n = int(torch.randint(len(train), (1,), generator=generator))
+        else:
+            n = int(torch.multinomial(weights, 1, generator=generator))
         pair, (label_t, label_s) = train[n], labels[n]
         net.train()
         logits = torch.cat(
