@@ -141,8 +141,10 @@ class AdaptConfig:
     )
     # SKD
     num_candidates: int = 4096
-    skd_lr: float = 1e-3  # Phi's
-    skd_context_lr: float = 1e-4  # the context network's
+    # a tenth of SKD's training rates: on the dev walk's tail (per-scan cache, 1500 steps)
+    # 1e-3 / 1e-4, 3e-4 / 3e-5 and these all gained ~7 %, these without the dips to +0-1 %
+    skd_lr: float = 1e-4  # Phi's
+    skd_context_lr: float = 1e-5  # the context network's
     skd_steps: int = 10_000  # time-bounded
     skd_val_every: int = 50
     fast_steps: int = 20_000  # time-bounded: at 3000 the student was still rising
