@@ -323,6 +323,14 @@ def test_skd_cache_describes_each_scan_once_and_rehearses_the_shipped_streams(wa
     assert origins[:10] == [f'{walk}:{i}-{i + 6}' for i in range(0, 30, 3)]
     assert all(o.startswith(REHEARSAL_ORIGIN) for o in origins[10:]) and len(origins) == 13
     assert train[0]['source'] is train[2]['target'], 'scan 6: one cloud for its two pairs'
+
+    def misfit(transform: torch.Tensor) -> float:  # median gap of scan 6 on scan 0, moved so
+        moved = train[0]['source']['cloud'] @ transform[:3, :3].T + transform[:3, 3]
+        return float(torch.cdist(moved, train[0]['target']['cloud']).min(dim=1).values.median())
+
+    # each scan at its own yaw, the pair's transform turned with them
+    assert misfit(train[0]['T_target_source']) < 0.2  # the 0.2 m grid
+    assert misfit(torch.from_numpy(pairs[(0, 6)]).float()) > 0.5
     assert [p['origin'] for p in val] == [f'{walk}:35-39'], 'the validation block only'
     for blob in train + val:  # the clouds the student's features need are kept
         cloud = blob['source']

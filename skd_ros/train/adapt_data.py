@@ -446,10 +446,11 @@ def write_skd_cache(
 ) -> int:
     """Cache the SKD pairs (``skd_data``'s files) until ``deadline`` (monotonic seconds).
 
-    Each scan is described once (``scan_NNNNN.pt``, its index in the recording) and a pair's
-    file names its two scans, so the cost is the scans' (a 300-scan walk: ~2000 pairs of ~250
-    scans, one 3DFeat-Net pass each), not the pairs'. Training files hold ``pairs``, then
-    ``rehearsal_pairs`` simulated pairs of the ``REHEARSAL_STREAMS`` (origin
+    Each scan is described once (``scan_NNNNN.pt``, its index in the recording), turned by a
+    random yaw of its own (``scan_yaw``: every pair is then turned, as the report's pairs are),
+    and a pair's file names its two scans, so the cost is the scans' (a 300-scan walk: ~2000
+    pairs of ~250 scans, one 3DFeat-Net pass each), not the pairs'. Training files hold
+    ``pairs``, then ``rehearsal_pairs`` simulated pairs of the ``REHEARSAL_STREAMS`` (origin
     ``REHEARSAL_ORIGIN``: SKD draws them at its ``rehearsal`` rate); validation files (every
     fifth, ``cache_index``) hold ``val_pairs`` while they last. At least ``min_pairs`` are
     written whatever the time; existing files are kept (resume). Returns the pairs cached.
@@ -462,7 +463,8 @@ def write_skd_cache(
     def scan(n: int) -> str:
         name = f'scan_{n:05d}'
         if not (out / f'{name}.pt').is_file():
-            blob = describe_cloud(pipeline, pipeline.model, recording.scans[n], data, n, True)
+            turned = recording.scans[n] @ scan_yaw(data.seed, n)[:3, :3].T.astype(np.float32)
+            blob = describe_cloud(pipeline, pipeline.model, turned, data, n, True)
             _save(blob, out / f'{name}.pt')
         return name
 
@@ -482,9 +484,10 @@ def write_skd_cache(
                 break
             path = out / f'pair_{cache_index(k - 1):05d}.pt'
             if not path.is_file():
+                turned = scan_yaw(data.seed, i) @ transform @ scan_yaw(data.seed, j).T
                 origin = f'{recording.source}:{i}-{j}'
                 _save({'target': scan(i), 'source': scan(j), 'origin': origin,
-                       'T_target_source': torch.from_numpy(transform).float()}, path)  # fmt: skip
+                       'T_target_source': torch.from_numpy(turned).float()}, path)  # fmt: skip
             done += 1
             bar.update()
         k -= 1  # the slot the recording's pairs ran out at
@@ -506,6 +509,12 @@ def write_skd_cache(
             done += 1
             bar.update()
     return done
+
+
+def scan_yaw(seed: int, n: int) -> np.ndarray:
+    """Return the random yaw (4x4) at which SKD's cache describes a recording's scan ``n``."""
+    yaw = np.random.default_rng([seed, 0x5CA, n]).uniform(0.0, 2.0 * math.pi)
+    return yaw_matrix(float(yaw))
 
 
 def write_guard_cache(data: SkdDataConfig, out: Path, count: int) -> Path:
