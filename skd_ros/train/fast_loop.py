@@ -89,6 +89,7 @@ def fast_matching_score(net: SkdFastNet, pairs: list[dict], k: int) -> float:
 
 def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     """Distil per ``cfg``; write ``<out>/skd_fast.pt`` (best on validation); return ``out``."""
+    start = time.monotonic()  # max_minutes bounds the call, loading the cache included
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
@@ -134,7 +135,6 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         best = scores['val_ms']
         net.save(out / 'skd_fast.pt', **shas, step=0, **scores, **info)
         log.write(json.dumps({'step': 0, **scores}) + '\n')
-    start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd_fast')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
         rows = torch.randint(len(features), (cfg.batch,), generator=generator)

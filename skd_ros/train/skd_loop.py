@@ -184,6 +184,7 @@ def _logits(net: SkdNet, cloud: dict, layer: int, generator=None) -> torch.Tenso
 
 def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     """Train per ``cfg``; write ``<out>/skd.pt`` (best on validation); return ``out``."""
+    start = time.monotonic()  # max_minutes bounds the call, loading the cache included
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
@@ -236,7 +237,6 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         best = scores['val_ms']
         net.save(out / 'skd.pt', sha, step=0, seed=cfg.seed, **scores, **info)
         log.write(json.dumps({'step': 0, **scores}) + '\n')
-    start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='skd')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
         if weights is None:
