@@ -361,12 +361,12 @@ def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
     kept = {}
     for floor in (0.0, 1.01):
         run = SkdTrainConfig(init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(tmp_path / str(floor)),
-                             data=data, lr=0.05, context_lr=0.01, max_steps=8, val_every=1,
+                             data=data, lr=0.02, context_lr=0.005, max_steps=16, val_every=1,
                              val_k=16, guard=str(guard), guard_floor=floor, threads=1)  # fmt: skip
         train_skd(run)
         rows = [json.loads(line) for line in (tmp_path / str(floor) / 'log.jsonl').open()]
         scored = [row for row in rows if 'val_ms' in row]
-        assert [row['step'] for row in scored] == list(range(9))
+        assert [row['step'] for row in scored] == list(range(17))
         assert all(0.0 <= row['guard_ms'] <= 1.0 for row in scored)
         kept[floor] = SkdNet.load(tmp_path / str(floor) / 'skd.pt').metadata['step']
         best = max(scored, key=lambda row: row['val_ms'])  # the first of equals, as the loop
