@@ -25,7 +25,7 @@ from skd_ros.nn.saliency import (
 from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, PCA, SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig, ContextNet, XConv
 from skd_ros.pipeline import Pipeline, PipelineConfig
-from skd_ros.train.skd_loop import balanced_bce, correspondence_labels
+from skd_ros.train.skd_loop import balanced_bce, cloud_labels, correspondence_labels
 
 
 def _cloud(n: int = 600, seed: int = 0) -> torch.Tensor:
@@ -190,6 +190,24 @@ def test_labels_and_balanced_loss():
     labels = torch.tensor([True, False, False, False])
     loss = balanced_bce(torch.zeros(4), labels)
     torch.testing.assert_close(loss, torch.tensor(np.log(2.0), dtype=torch.float32))
+
+
+def test_a_scan_in_several_pairs_learns_its_match_rate():
+    scan, other, third = ({'xyz': torch.zeros(4, 3)} for _ in range(3))
+    pairs = [{'target': scan, 'source': other}, {'target': third, 'source': scan}]
+    labels = [
+        (torch.tensor([True, False, False, True]), torch.tensor([True, True, False, False])),
+        (torch.tensor([False, False, True, True]), torch.tensor([True, True, False, False])),
+    ]
+    (scan_1, other_1), (third_2, scan_2) = cloud_labels(pairs, labels)
+    torch.testing.assert_close(scan_1, torch.tensor([1.0, 0.5, 0.0, 0.5]))
+    torch.testing.assert_close(scan_2, scan_1)
+    torch.testing.assert_close(other_1, torch.tensor([1.0, 1.0, 0.0, 0.0]))
+    torch.testing.assert_close(third_2, torch.tensor([0.0, 0.0, 1.0, 1.0]))
+    # with as many positives in each pair, the soft loss is the mean of the pairs' losses
+    logits = torch.tensor([2.0, -1.0, 0.5, -3.0])
+    hard = [balanced_bce(logits, labels[0][0]), balanced_bce(logits, labels[1][1])]
+    torch.testing.assert_close(balanced_bce(logits, scan_1), (hard[0] + hard[1]) / 2)
 
 
 def test_saliency_detector_selects_top_k(model):

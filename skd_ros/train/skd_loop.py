@@ -3,8 +3,12 @@
 Labels (Sec. III-B): a candidate is a keypoint when its descriptor nearest neighbour among the
 other cloud's candidates lies within ``radius_m`` (1 m) of its ground-truth-warped position,
 computed in both directions; with ``mutual`` the two must also be each other's nearest
-neighbours. Loss: per-point two-class softmax cross-entropy (binary, on the logit) over the
-stacked clouds, each class weighted by half the inverse of its count (balanced). The PCA stays
+neighbours. A cloud that is in several pairs (a recorded scan of ``skd_train adapt``'s cache
+is in ~40) is trained towards the share of its pairs in which each candidate is a keypoint
+(``cloud_labels``): SKD ranks a cloud alone, so its target is the rate over the partners a
+scan meets, not the one partner drawn. Loss: per-point two-class softmax cross-entropy (binary,
+on the logit) over the stacked clouds, each class weighted by half the inverse of its (soft)
+count (balanced). The PCA stays
 as fitted; the 3DFeat-Net is fixed (its saliency and descriptors are cached). The model kept is
 the one with the best validation matching score of its own top-K (``val_k`` per cloud; the
 evaluation's metric on held-out cached pairs, never kitti00). ``layer=0`` picks the saliency
@@ -43,6 +47,8 @@ from skd_ros.train.skd_data import (
     load_cache,
     load_pairs,
 )
+
+EPS = 1e-6  # the least class count balanced_bce divides by
 
 
 @dataclass(frozen=True)
@@ -115,12 +121,38 @@ def draw_weights(pairs: list[dict], rehearsal: float) -> torch.Tensor | None:
     return share / torch.where(simulated, simulated.sum(), (~simulated).sum())
 
 
+def cloud_labels(
+    pairs: list[dict], labels: list[tuple[torch.Tensor, torch.Tensor]]
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Each cloud's ``labels`` averaged over every pair it is in (a cloud is its dict).
+
+    A cloud in one pair keeps its labels (as floats); a recorded scan shared by many pairs gets
+    the share of them in which each of its candidates is a keypoint.
+    """
+    sums: dict[int, torch.Tensor] = {}
+    counts: dict[int, int] = {}
+    for pair, pair_labels in zip(pairs, labels, strict=True):
+        for side, label in zip(('target', 'source'), pair_labels, strict=True):
+            key = id(pair[side])
+            sums[key] = sums.get(key, 0) + label.float()
+            counts[key] = counts.get(key, 0) + 1
+    return [
+        (sums[id(p['target'])] / counts[id(p['target'])],
+         sums[id(p['source'])] / counts[id(p['source'])])
+        for p in pairs
+    ]  # fmt: skip
+
+
 def balanced_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy with each class weighted 0.5 / its count (a missing class weighs 0)."""
+    """Cross-entropy, each class weighted 0.5 / its count (a missing class weighs 0).
+
+    ``labels`` may be soft (``cloud_labels``): a label y counts y positive and 1 - y negative.
+    """
     labels = labels.float()
-    pos, neg = labels.sum(), (1 - labels).sum()
-    weight = torch.where(labels > 0, 0.5 / pos.clamp_min(1), 0.5 / neg.clamp_min(1))
-    return (F.binary_cross_entropy_with_logits(logits, labels, reduction='none') * weight).sum()
+    pos, neg = labels.sum().clamp_min(EPS), (1 - labels).sum().clamp_min(EPS)
+    positive = labels * F.softplus(-logits) * (0.5 / pos)  # -log sigmoid(logit)
+    negative = (1 - labels) * F.softplus(logits) * (0.5 / neg)  # -log(1 - sigmoid(logit))
+    return (positive + negative).sum()
 
 
 def topk_matching_score(
@@ -206,6 +238,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     labels = [correspondence_labels(p, cfg.radius_m, cfg.mutual) for p in train]
     positive = sum(int(a.sum() + b.sum()) for a, b in labels)
     total = sum(len(a) + len(b) for a, b in labels)
+    labels = cloud_labels(train, labels)
     weights = draw_weights(train, cfg.rehearsal)
     generator = torch.Generator().manual_seed(cfg.seed)
     step, best = 0, -1.0
