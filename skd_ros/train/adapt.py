@@ -521,12 +521,13 @@ def _fast_guard(config: AdaptConfig, work: Path, guard: Path) -> dict:
     ``forget_tolerance``, or its start (on the kept 3DFeat-Net's) if that is lower.
     """
     student = SkdFastNet.load(DEFAULT_FAST_WEIGHTS)
-    scores = {}
-    for name, folder in (('shipped', _guard_folder(config, work, DEFAULT_WEIGHTS)),
-                         ('start', guard)):  # fmt: skip
+    folders = {'shipped': _guard_folder(config, work, DEFAULT_WEIGHTS), 'start': guard}
+    scored: dict[Path, float] = {}  # the shipped 3DFeat-Net kept: one folder, scored once
+    for folder in dict.fromkeys(folders.values()):
         pairs = load_pairs(folder)
         add_features(student, pairs)
-        scores[name] = fast_matching_score(student, pairs, config.num_keypoints)
+        scored[folder] = fast_matching_score(student, pairs, config.num_keypoints)
+    scores = {name: scored[folder] for name, folder in folders.items()}
     floor = min((1 - config.forget_tolerance) * scores['shipped'], scores['start'])
     return {'ms': scores, 'floor': floor}
 
