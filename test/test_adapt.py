@@ -117,6 +117,12 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     results = json.loads((out / 'results.json').read_text())
     assert results['held_out']['pairs'] == 2 and results['train_pairs'] >= adapt.MIN_SKD_PAIRS
     assert 'skd (adapted)' in results['rows']
+    for detector in ('skd_fast', 'skd', 'featnet'):  # the pairs named agree with the counts
+        shipped, adapted = (results['rows'][f'{detector} ({w})'] for w in ('shipped', 'adapted'))
+        changes = adapted['registration_changes']
+        change = adapted['registration']['successes'] - shipped['registration']['successes']
+        assert change == len(changes['gained']) - len(changes['lost']), detector
+        assert f'- {detector}: lost ' in report
     guard = results['guard']  # what each kept model scores on the forgetting guard's pairs
     assert guard['pairs'] == 2 and 'Forgetting guard' in report
     for name in ('skd', 'skd_fast'):

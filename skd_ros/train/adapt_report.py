@@ -7,7 +7,9 @@
   with the shipped weights and once with the adapted ones (the default detector ``skd_fast``,
   ``skd`` and ``featnet``), and ISS keypoints with oriented FPFH + RANSAC as the classical row.
   The reference transforms are the run's (KISS-ICP odometry refined by ICP per pair, not
-  ground truth, unless a poses file was given).
+  ground truth, unless a poses file was given). Each adapted row names the held-out pairs it
+  registers and the shipped weights do not, and the reverse (``registration_changes``): a
+  success count alone hides which places got worse.
 - ``report_markdown``, ``model_card``: the two Markdown files; both name the poses' source.
 """
 
@@ -79,19 +81,53 @@ def evaluate_weights(
     base = EvaluationConfig(
         num_keypoints=(num_keypoints,), pipeline=pipeline, ransac=RansacConfig(seed=seed)
     )
-    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, CLASSICAL)))
+    shipped_rows: list[dict] = []
+    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, CLASSICAL)),
+                             on_row=shipped_rows.append)  # fmt: skip
     weights = {f'{name}_weights': str(adapted / f'{name}.pt')
                for name in ('featnet', 'skd', 'skd_fast')}  # fmt: skip
+    tuned_rows: list[dict] = []
     tuned = evaluate_pairs(
-        pairs, replace(base, methods=LEARNED, pipeline=replace(pipeline, **weights))
-    )
+        pairs, replace(base, methods=LEARNED, pipeline=replace(pipeline, **weights)),
+        on_row=tuned_rows.append,
+    )  # fmt: skip
     key = str(num_keypoints)
     rows = {}
     for method in LEARNED:
+        before, after = (_registered(found, method) for found in (shipped_rows, tuned_rows))
         rows[f'{method} (shipped)'] = shipped['detectors'][method][key]
-        rows[f'{method} (adapted)'] = tuned['detectors'][method][key]
+        rows[f'{method} (adapted)'] = {
+            **tuned['detectors'][method][key],
+            'registration_changes': {'lost': sorted(before - after),
+                                     'gained': sorted(after - before)},
+        }  # fmt: skip
     rows['ISS + oriented FPFH (classical)'] = shipped['detectors'][CLASSICAL][key]
     return rows
+
+
+def _registered(rows: list[dict], method: str) -> set[tuple[int, int]]:
+    """Return the (target, source) scans of the pairs ``method``'s rows register."""
+    return {
+        (int(row['i']), int(row['j']))
+        for row in rows
+        if row['method'] == method and not row.get('skipped')
+        and row['rte_m'] <= SUCCESS_RTE_M and row['rre_deg'] <= SUCCESS_RRE_DEG
+    }  # fmt: skip
+
+
+def registration_changes(rows: dict[str, dict]) -> str:
+    """One line per adapted detector: the held-out pairs (scans) it lost and gained."""
+
+    def scans(pairs: list) -> str:
+        return ', '.join(f'{i}-{j}' for i, j in pairs) or 'none'
+
+    lines = ['Held-out pairs (target-source scans) the adapted weights register differently:']
+    for name, row in rows.items():
+        if 'registration_changes' in row:
+            changes = row['registration_changes']
+            lines.append(f'- {name.removesuffix(" (adapted)")}: lost {scans(changes["lost"])}; '
+                         f'gained {scans(changes["gained"])}')  # fmt: skip
+    return '\n'.join(lines)
 
 
 def results_table(rows: dict[str, dict]) -> str:
@@ -127,6 +163,8 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         'default detector (`skd_detector`), `skd` the paper\'s.',
         '',
         results_table(rows),
+        '',
+        registration_changes(rows),
         '',
         f'Training: {summary["minutes"]["total"]:.1f} min of a {summary["max_minutes"]:g} min '
         f'budget ({_stages(summary["minutes"])}); {summary["train_pairs"]} training pairs, '
