@@ -89,6 +89,16 @@ def repeatability(
     return float(np.mean(dist < radius))
 
 
+def registration_success(
+    rte_m: np.ndarray | float,
+    rre_deg: np.ndarray | float,
+    max_rte_m: float = SUCCESS_RTE_M,
+    max_rre_deg: float = SUCCESS_RRE_DEG,
+) -> np.ndarray:
+    """Whether each registration succeeded: RTE and geodesic RRE within the protocol's bounds."""
+    return (np.asarray(rte_m) <= max_rte_m) & (np.asarray(rre_deg) <= max_rre_deg)
+
+
 def registration_table(
     rte_m: np.ndarray,
     rre_deg: np.ndarray,
@@ -101,7 +111,7 @@ def registration_table(
     """Summarise per-pair registration results into the protocol's table (fractions in [0, 1])."""
     rte_m = np.asarray(rte_m, dtype=np.float64)
     rre_deg = np.asarray(rre_deg, dtype=np.float64)
-    success = (rte_m <= max_rte_m) & (rre_deg <= max_rre_deg)
+    success = registration_success(rte_m, rre_deg, max_rte_m, max_rre_deg)
     table = {
         'pairs': int(success.size),
         'successes': int(success.sum()),

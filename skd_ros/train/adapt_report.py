@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 
 from skd_ros.datasets._geometry import pose_to_xyz_quat  # noqa: E402
 from skd_ros.evaluation import EvalPair, EvaluationConfig, evaluate_pairs  # noqa: E402
-from skd_ros.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M  # noqa: E402
+from skd_ros.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, registration_success  # noqa: E402
 from skd_ros.pipeline import PipelineConfig  # noqa: E402
 from skd_ros.registration import RansacConfig  # noqa: E402
 from skd_ros.train.adapt_data import KISS_ICP, Odometry, Recording, poses_name  # noqa: E402
@@ -111,7 +111,7 @@ def _registered(rows: list[dict], method: str) -> set[tuple[int, int]]:
         (int(row['i']), int(row['j']))
         for row in rows
         if row['method'] == method and not row.get('skipped')
-        and row['rte_m'] <= SUCCESS_RTE_M and row['rre_deg'] <= SUCCESS_RRE_DEG
+        and registration_success(row['rte_m'], row['rre_deg'])
     }  # fmt: skip
 
 
