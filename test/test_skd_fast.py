@@ -116,7 +116,8 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     out = tmp_path / 'run'
     args = ['fast', '--real-root', str(root), '--cache', str(tmp_path / 'cache'),
             '--num-pairs', '10', '--num-candidates', '256', '--batch', '256', '--val-every', '2',
-            '--threads', '1', '--out', str(out), '--scales', '1', '2']  # fmt: skip
+            '--threads', '1', '--out', str(out), '--scales', '1', '2',
+            '--label-weight', '0.5']  # fmt: skip
     train_main([*args, '--max-steps', '4'])
     rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
     assert rows[0]['train_pairs'] == 8 and rows[0]['val_pairs'] == 2

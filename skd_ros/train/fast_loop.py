@@ -2,15 +2,15 @@
 
 Loss: binary cross-entropy of the student's logit against the teacher's likelihood (soft
 targets) over random batches of the cached candidates of the training pairs, plus
-``label_weight`` times SKD's own loss on its correspondence labels (``skd_loop``: balanced
-cross-entropy, descriptor nearest neighbour within 1 m), which the student may learn beyond
-the teacher. ``init_weights`` starts from a trained student (its feature standardisation
-kept), as ``skd_train adapt`` does from the shipped one; it is then validated before the first
-step, so a fine-tune that never beats it keeps it. The model kept is the one with the best
-validation matching score of its own top-K on the held-out cached pairs, the measure by which
-SKD itself was chosen (``skd_loop.matching_score``; the teacher's score on the same pairs is
-logged beside it); with a ``guard``, only while its score on those pairs (what the start was
-trained on) stays at least ``guard_floor``, as in ``skd_loop``.
+``label_weight`` times SKD's own loss on its targets (``skd_loop``: balanced cross-entropy
+towards each cloud's rate of descriptor nearest neighbours within 1 m over its pairs), which
+the student may learn beyond the teacher. ``init_weights`` starts from a trained student (its
+feature standardisation kept), as ``skd_train adapt`` does from the shipped one; it is then
+validated before the first step, so a fine-tune that never beats it keeps it. The model kept is
+the one with the best validation matching score of its own top-K on the held-out cached pairs,
+the measure by which SKD itself was chosen (``skd_loop.matching_score``; the teacher's score on
+the same pairs is logged beside it); with a ``guard``, only while its score on those pairs
+(what the start was trained on) stays at least ``guard_floor``, as in ``skd_loop``.
 kitti00 is never read.
 """
 
@@ -23,19 +23,18 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from tqdm import tqdm
 
 from skd_ros.nn.skd import file_sha256
 from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
+from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores
 from skd_ros.train.skd_data import load_cache, load_pairs
 from skd_ros.train.skd_loop import (
     balanced_bce,
+    cloud_labels,
     correspondence_labels,
-    keeps,
     matching_score,
-    validation_scores,
 )
 
 
@@ -100,8 +99,9 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     guard = [] if cfg.guard is None else load_pairs(Path(cfg.guard))
     add_features(net, train + val + guard)
     features, target = _stack(train, 'features'), torch.sigmoid(_stack(train, 'teacher'))
-    if cfg.label_weight > 0:  # SKD's labels: a descriptor similarity matrix per pair
-        labels = torch.cat([torch.cat(correspondence_labels(p)) for p in train])
+    if cfg.label_weight > 0:  # SKD's targets: each cloud's rate over its pairs, as stacked
+        rates = cloud_labels(train, [correspondence_labels(p) for p in train])
+        labels = torch.cat([torch.cat(pair_rates) for pair_rates in rates])
     if cfg.init_weights is None:
         net.fit_standardisation(features)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -126,17 +126,7 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
 
-    def validate() -> dict[str, float]:
-        return validation_scores(lambda pairs: fast_matching_score(net, pairs, cfg.val_k),
-                                 val, guard)  # fmt: skip
-
-    if cfg.init_weights is not None and step == 0:  # the start is a candidate too
-        scores = validate()
-        best = scores['val_ms']
-        net.save(out / 'skd_fast.pt', **shas, step=0, **scores, **info)
-        log.write(json.dumps({'step': 0, **scores}) + '\n')
-    bar = tqdm(total=cfg.max_steps, initial=step, desc='skd_fast')
-    while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
+    def train_step() -> float:
         rows = torch.randint(len(features), (cfg.batch,), generator=generator)
         net.train()
         logits = net(features[rows])
@@ -146,22 +136,28 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        step += 1
-        bar.update()
-        record = {'step': step, 'loss': loss.item(), 'minutes': (time.monotonic() - start) / 60}
-        if step % cfg.val_every == 0 or step == cfg.max_steps:
-            scores = validate()
-            record.update(scores)
-            if keeps(scores, best, cfg.guard_floor):
-                best = scores['val_ms']
-                net.save(out / 'skd_fast.pt', **shas, step=step, **scores, **info)
-            save_training(ckpt_path, {'net': net}, opt, generator, step, best)
-            bar.set_postfix(
-                val_ms=f'{record["val_ms"]:.3f}', teacher=f'{info["teacher_val_ms"]:.3f}'
-            )
-        log.write(json.dumps(record) + '\n')
-        log.flush()
-    bar.close()
+        return loss.item()
+
+    def validate() -> dict[str, float]:
+        return validation_scores(lambda pairs: fast_matching_score(net, pairs, cfg.val_k),
+                                 val, guard)  # fmt: skip
+
+    def save_best(at: int, scores: dict[str, float]) -> None:
+        net.save(out / 'skd_fast.pt', **shas, step=at, **scores, **info)
+
+    step, best = run_keep_best(
+        LoopLimits.of(cfg, start),
+        train_step,
+        validate,
+        save_best,
+        lambda at, kept: save_training(ckpt_path, {'net': net}, opt, generator, at, kept),
+        log,
+        step=step,
+        best=best,
+        start_is_candidate=start_from is not None,
+        desc='skd_fast',
+        postfix={'teacher': f'{info["teacher_val_ms"]:.3f}'},
+    )
     if not (out / 'skd_fast.pt').is_file():
-        net.save(out / 'skd_fast.pt', **shas, step=step, val_ms=best, **info)
+        save_best(step, {'val_ms': best})
     return out

@@ -24,7 +24,6 @@ rehearsal pairs, whatever their number (``draw_weights``).
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -32,13 +31,13 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from tqdm import tqdm
 
 from skd_ros.nn.saliency import LAYERS
 from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.context_loop import random_yaw
+from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores
 from skd_ros.train.skd_data import (
     REHEARSAL_ORIGIN,
     SkdDataConfig,
@@ -182,21 +181,6 @@ def choose_layer(val: list[dict], k: int) -> dict[int, float]:
     }
 
 
-def validation_scores(
-    score: Callable[[list[dict]], float], val: list[dict], guard: list[dict]
-) -> dict[str, float]:
-    """``val_ms``: ``score`` of the validation pairs; ``guard_ms`` of the guard's, if any."""
-    scores = {'val_ms': score(val)}
-    if guard:
-        scores['guard_ms'] = score(guard)
-    return scores
-
-
-def keeps(scores: dict[str, float], best: float, guard_floor: float) -> bool:
-    """Whether a checkpoint beats ``best`` on validation and holds the guard's floor."""
-    return scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= guard_floor
-
-
 def skd_matching_score(net: SkdNet, pairs: list[dict], k: int) -> float:
     """``matching_score`` of ``net``'s top ``k`` on cached pairs (eval mode, no gradients)."""
     net.eval()
@@ -257,17 +241,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     log = (out / 'log.jsonl').open('a')
     log.write(json.dumps(info) + '\n')
 
-    def validate() -> dict[str, float]:
-        return validation_scores(lambda pairs: skd_matching_score(net, pairs, cfg.val_k),
-                                 val, guard)  # fmt: skip
-
-    if cfg.init_weights is not None and step == 0:  # the start is a candidate too
-        scores = validate()
-        best = scores['val_ms']
-        net.save(out / 'skd.pt', sha, step=0, seed=cfg.seed, **scores, **info)
-        log.write(json.dumps({'step': 0, **scores}) + '\n')
-    bar = tqdm(total=cfg.max_steps, initial=step, desc='skd')
-    while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:
+    def train_step() -> float:
         if weights is None:
             n = int(torch.randint(len(train), (1,), generator=generator))
         else:
@@ -284,21 +258,29 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        step += 1
-        bar.update()
-        record = {'step': step, 'loss': loss.item(), 'minutes': (time.monotonic() - start) / 60}
-        if step % cfg.val_every == 0 or step == cfg.max_steps:
-            scores = validate()
-            record.update(scores)
-            if keeps(scores, best, cfg.guard_floor):
-                best = scores['val_ms']
-                net.save(out / 'skd.pt', sha, step=step, seed=cfg.seed, **scores, **info)
-            save_training(ckpt_path, {'net': net}, opt, generator, step, best)
-        log.write(json.dumps(record) + '\n')
-        log.flush()
-    bar.close()
+        return loss.item()
+
+    def validate() -> dict[str, float]:
+        return validation_scores(lambda pairs: skd_matching_score(net, pairs, cfg.val_k),
+                                 val, guard)  # fmt: skip
+
+    def save_best(at: int, scores: dict[str, float]) -> None:
+        net.save(out / 'skd.pt', sha, step=at, seed=cfg.seed, **scores, **info)
+
+    step, best = run_keep_best(
+        LoopLimits.of(cfg, start),
+        train_step,
+        validate,
+        save_best,
+        lambda at, kept: save_training(ckpt_path, {'net': net}, opt, generator, at, kept),
+        log,
+        step=step,
+        best=best,
+        start_is_candidate=cfg.init_weights is not None,
+        desc='skd',
+    )
     if not (out / 'skd.pt').is_file():
-        net.save(out / 'skd.pt', sha, step=step, val_ms=best, seed=cfg.seed, **info)
+        save_best(step, {'val_ms': best})
     return out
 
 
