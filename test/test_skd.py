@@ -192,6 +192,20 @@ def test_labels_and_balanced_loss():
     torch.testing.assert_close(loss, torch.tensor(np.log(2.0), dtype=torch.float32))
 
 
+def test_angular_labels_hold_near_matches_to_a_tighter_tolerance():
+    """With ``angular_deg`` a match 0.5 m off counts far from the sensor, not near it."""
+    xyz = torch.tensor([[3.0, 0.0, 0.0], [0.0, 30.0, 0.0], [-10.0, 0.0, 0.0]])
+    desc = torch.eye(3)
+    shifted = xyz + torch.tensor([0.0, 0.0, 0.5])  # each source point lies 0.5 m from its place
+    target, source = {'xyz': xyz, 'descriptor': desc}, {'xyz': shifted, 'descriptor': desc}
+    pair = {'target': target, 'source': source, 'T_target_source': torch.eye(4)}
+    # tolerances: 0 deg 1 m each; 3 deg 0.16, 1 (capped), 0.52 m; 1 deg 0.05, 0.52, 0.17 m
+    for angular, expected in ((0.0, [True, True, True]), (3.0, [False, True, True]),
+                              (1.0, [False, True, False])):  # fmt: skip
+        label_t, label_s = correspondence_labels(pair, 1.0, mutual=True, angular_deg=angular)
+        assert label_t.tolist() == expected and label_s.tolist() == expected, angular
+
+
 def test_a_scan_in_several_pairs_learns_its_match_rate():
     scan, other, third = ({'xyz': torch.zeros(4, 3)} for _ in range(3))
     pairs = [{'target': scan, 'source': other}, {'target': third, 'source': scan}]

@@ -314,6 +314,12 @@ def _add_adapt(sub: argparse._SubParsersAction) -> None:
         default=d.rehearsal,
         help="share of training draws from the shipped weights' simulated streams (forgetting)",
     )
+    ap.add_argument(
+        '--skd-angular-deg',
+        type=float,
+        default=d.skd_angular_deg,
+        help="SKD's targets: a match also within range x tan(this) of its place (0: 1 m only)",
+    )
     ap.add_argument('--fast-steps', type=int, default=d.fast_steps, help='step cap (skd_fast)')
     ap.add_argument(
         '--guard-pairs',
@@ -359,6 +365,7 @@ def _run_adapt(args: argparse.Namespace) -> None:
         val_fraction=args.val_fraction,
         featnet_steps=args.featnet_steps,
         skd_steps=args.skd_steps,
+        skd_angular_deg=args.skd_angular_deg,
         fast_steps=args.fast_steps,
         rehearsal=args.rehearsal,
         guard_pairs=args.guard_pairs,

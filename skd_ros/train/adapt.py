@@ -147,6 +147,9 @@ class AdaptConfig:
     skd_context_lr: float = 1e-5  # the context network's
     skd_steps: int = 10_000  # time-bounded
     skd_val_every: int = 50
+    # a target also within range x tan 3 deg: on the dev walk's 200-pair tail +14 % matching
+    # score for 4 of 200 registrations lost, where the 1 m targets lost 11 for +13 %
+    skd_angular_deg: float = 3.0
     fast_steps: int = 20_000  # time-bounded: at 3000 the student was still rising
     # report
     num_keypoints: int = 512
@@ -190,6 +193,8 @@ class AdaptConfig:
             raise AdaptError('pair.sim_fraction must be 1: every triplet comes from the pairs')
         if self.skd_rehearsal_pairs < 0:
             raise AdaptError(f'skd_rehearsal_pairs={self.skd_rehearsal_pairs}: must be >= 0')
+        if not 0 <= self.skd_angular_deg < 90:
+            raise AdaptError(f'skd_angular_deg={self.skd_angular_deg}: must be in [0, 90)')
         if self.num_candidates < 64:
             raise AdaptError(f'num_candidates={self.num_candidates}: must be >= 64')
         return self
@@ -448,6 +453,7 @@ def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
                 threads=config.threads, val_k=config.num_keypoints, guard=str(guard),
                 guard_floor=state['featnet_choice']['guard']['skd_floor'],
                 rehearsal=config.rehearsal, lr=config.skd_lr, context_lr=config.skd_context_lr,
+                angular_deg=config.skd_angular_deg,
             ), resume=True)  # fmt: skip
     fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
                                cache=str(work / 'fast_cache'))  # fmt: skip

@@ -24,6 +24,7 @@ rehearsal pairs, whatever their number (``draw_weights``).
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -64,6 +65,7 @@ class SkdTrainConfig:
     use_context: bool = True
     radius_m: float = 1.0
     mutual: bool = True
+    angular_deg: float = 0.0  # > 0: labels also within range x tan(angular_deg) (adapt's 3)
     lr: float = 1e-3
     context_lr: float = 1e-4
     max_steps: int = 4000
@@ -83,6 +85,8 @@ class SkdTrainConfig:
             raise ValueError(f'SkdTrainConfig.layer must be 0 (auto) or in {LAYERS}: {self.layer}')
         if self.radius_m <= 0 or self.val_k < 1:
             raise ValueError(f'SkdTrainConfig: radius_m and val_k must be > 0: {self}')
+        if not 0 <= self.angular_deg < 90:
+            raise ValueError(f'SkdTrainConfig.angular_deg must be in [0, 90): {self.angular_deg}')
 
 
 def _warp(xyz: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
@@ -90,16 +94,26 @@ def _warp(xyz: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
 
 
 def correspondence_labels(
-    pair: dict, radius_m: float = 1.0, mutual: bool = True
+    pair: dict, radius_m: float = 1.0, mutual: bool = True, angular_deg: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Boolean keypoint labels (target (Mt,), source (Ms,)) conditioned on the descriptor."""
+    """Boolean keypoint labels (target (Mt,), source (Ms,)) conditioned on the descriptor.
+
+    With ``angular_deg`` > 0 a match must also lie within range x tan(angular_deg) of the
+    true place (range from the target's origin, at most ``radius_m``): a near point's 1 m is
+    a large angle, and such matches let RANSAC settle on a turned pose.
+    """
     target, source = pair['target'], pair['source']
     warped = _warp(source['xyz'], pair['T_target_source'])
+    tol_t, tol_s = radius_m, radius_m
+    if angular_deg > 0:
+        tan = math.tan(math.radians(angular_deg))
+        tol_t = (tan * target['xyz'].norm(dim=1)).clamp(max=radius_m)
+        tol_s = (tan * warped.norm(dim=1)).clamp(max=radius_m)
     # each direction its own product: a row argmax is ~2x faster than a column one
     nn_ts = (target['descriptor'] @ source['descriptor'].T).argmax(dim=1)
     nn_st = (source['descriptor'] @ target['descriptor'].T).argmax(dim=1)
-    label_t = (target['xyz'] - warped[nn_ts]).norm(dim=1) < radius_m
-    label_s = (warped - target['xyz'][nn_st]).norm(dim=1) < radius_m
+    label_t = (target['xyz'] - warped[nn_ts]).norm(dim=1) < tol_t
+    label_s = (warped - target['xyz'][nn_st]).norm(dim=1) < tol_s
     if mutual:
         label_t &= nn_st[nn_ts] == torch.arange(len(nn_ts))
         label_s &= nn_ts[nn_st] == torch.arange(len(nn_st))
@@ -215,7 +229,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
             {'params': net.context.parameters(), 'lr': cfg.context_lr},
         ]
     )
-    labels = [correspondence_labels(p, cfg.radius_m, cfg.mutual) for p in train]
+    labels = [correspondence_labels(p, cfg.radius_m, cfg.mutual, cfg.angular_deg) for p in train]
     positive = sum(int(a.sum() + b.sum()) for a, b in labels)
     total = sum(len(a) + len(b) for a, b in labels)
     labels = cloud_labels(train, labels)
