@@ -13,7 +13,8 @@
    from its own checkpoint and each starting from the shipped model, which it keeps unless the
    recording's validation pairs say the tuned one is better: 3DFeat-Net fine-tuned on the
    pairs (``featnet_loop``; kept by ``_choose_featnet``), the SKD cache for the 3DFeat-Net
-   kept (``skd_data``'s format), SKD fine-tuned for it (``skd_loop``) and the default
+   kept (``skd_data``'s format), SKD fine-tuned for it (``skd_loop``; a target match within
+   1 m and range x tan ``skd_angular_deg`` of its place) and the default
    detector's student distilled from that SKD (``fast_loop``); none may forget: each keeps a
    tuned model only while its matching score on the forgetting guard's simulated pairs
    (``write_guard_cache``) stays within ``forget_tolerance`` of the shipped weights';

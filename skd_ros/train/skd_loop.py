@@ -3,22 +3,24 @@
 Labels (Sec. III-B): a candidate is a keypoint when its descriptor nearest neighbour among the
 other cloud's candidates lies within ``radius_m`` (1 m) of its ground-truth-warped position,
 computed in both directions; with ``mutual`` the two must also be each other's nearest
-neighbours. A cloud that is in several pairs (a recorded scan of ``skd_train adapt``'s cache is
-in ~40) is trained towards the share of its pairs in which each candidate is a keypoint
-(``cloud_labels``): SKD ranks a cloud alone, so its target is the rate over the partners a scan
-meets, not the one partner drawn. Loss: per-point two-class softmax cross-entropy (binary, on
-the logit) over the stacked clouds, each class weighted by half the inverse of its (soft) count
-(balanced). The PCA stays as fitted; the 3DFeat-Net is fixed (its saliency and descriptors are
-cached). The model kept is the one with the best validation matching score of its own top-K
-(``val_k`` per cloud; the evaluation's metric on held-out cached pairs, never kitti00).
-``layer=0`` picks the saliency layer with the best validation matching score of the untrained
-score s_i. ``init_weights`` starts from a trained SKD instead of a pretrained context (its PCA,
-context, Phi and layer; ``skd_train adapt`` fine-tunes the shipped one for its 3DFeat-Net),
-validated before the first step so that a fine-tune that never beats it keeps it. With a
-``guard`` (cached pairs of what the start was trained on, never trained on here) a better
-checkpoint is kept only while its matching score on them stays at least ``guard_floor``: a
-fine-tune must not forget. ``rehearsal`` is the share of steps that draw one of the cache's
-rehearsal pairs, whatever their number (``draw_weights``).
+neighbours; with ``angular_deg`` (``skd_train adapt``: 3) also within range x tan(angular_deg),
+so that a near point's match must be as precise in angle as a far one's. A cloud that is in
+several pairs (a recorded scan of ``skd_train adapt``'s cache is in ~40) is trained towards the
+share of its pairs in which each candidate is a keypoint (``cloud_labels``): SKD ranks a cloud
+alone, so its target is the rate over the partners a scan meets, not the one partner drawn.
+Loss: per-point two-class softmax cross-entropy (binary, on the logit) over the stacked clouds,
+each class weighted by half the inverse of its (soft) count (balanced). The PCA stays as
+fitted; the 3DFeat-Net is fixed (its saliency and descriptors are cached). The model kept is
+the one with the best validation matching score of its own top-K (``val_k`` per cloud; the
+evaluation's metric on held-out cached pairs, never kitti00). ``layer=0`` picks the saliency
+layer with the best validation matching score of the untrained score s_i. ``init_weights``
+starts from a trained SKD instead of a pretrained context (its PCA, context, Phi and layer;
+``skd_train adapt`` fine-tunes the shipped one for its 3DFeat-Net), validated before the first
+step so that a fine-tune that never beats it keeps it. With a ``guard`` (cached pairs of what
+the start was trained on, never trained on here) a better checkpoint is kept only while its
+matching score on them stays at least ``guard_floor``: a fine-tune must not forget.
+``rehearsal`` is the share of steps that draw one of the cache's rehearsal pairs, whatever
+their number (``draw_weights``).
 """
 
 from __future__ import annotations
