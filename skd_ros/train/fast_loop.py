@@ -26,7 +26,6 @@ import torch.nn.functional as F  # noqa: N812
 
 from skd_ros.nn.skd import file_sha256
 from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
-from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
 from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores
 from skd_ros.train.skd_data import load_cache, load_pairs
@@ -106,10 +105,6 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         net.fit_standardisation(features)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
-    step, best = 0, -1.0
-    ckpt_path = out / 'checkpoint.pt'
-    if resume and ckpt_path.is_file():
-        step, best = restore_training(ckpt_path, {'net': net}, opt, generator)
     shas = {
         'skd_sha256': file_sha256(cfg.data.skd_weights),
         'featnet_sha256': file_sha256(cfg.data.pairs.featnet_weights),
@@ -145,19 +140,19 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     def save_best(at: int, scores: dict[str, float]) -> None:
         net.save(out / 'skd_fast.pt', **shas, step=at, **scores, **info)
 
-    step, best = run_keep_best(
+    run_keep_best(
         LoopLimits.of(cfg, start),
+        {'net': net},
+        opt,
+        generator,
         train_step,
         validate,
         save_best,
-        lambda at, kept: save_training(ckpt_path, {'net': net}, opt, generator, at, kept),
+        out / 'skd_fast.pt',
         log,
-        step=step,
-        best=best,
+        resume=resume,
         start_is_candidate=start_from is not None,
         desc='skd_fast',
         postfix={'teacher': f'{info["teacher_val_ms"]:.3f}'},
     )
-    if not (out / 'skd_fast.pt').is_file():
-        save_best(step, {'val_ms': best})
     return out

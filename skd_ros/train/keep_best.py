@@ -2,8 +2,8 @@
 
 Every ``val_every`` steps (and at the last one) the model is validated; it is kept
 (``save_best``) when its validation matching score beats the best so far while it holds the
-guard's floor (``keeps``), and the run is checkpointed (``checkpoint``), so a stopped run resumes
-from its last validation. With ``start_is_candidate`` the starting model is validated and kept
+guard's floor (``keeps``), and the run is checkpointed, so a stopped run resumes from its last
+validation. With ``start_is_candidate`` the starting model is validated and kept
 before the first step: a fine-tune that never beats it keeps it.
 """
 
@@ -14,9 +14,13 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TextIO
 
+import torch
 from tqdm import tqdm
+
+from skd_ros.train.checkpoint import restore_training, save_training
 
 
 @dataclass(frozen=True)
@@ -52,23 +56,32 @@ def keeps(scores: dict[str, float], best: float, guard_floor: float) -> bool:
 
 def run_keep_best(
     limits: LoopLimits,
+    modules: dict[str, torch.nn.Module],
+    opt: torch.optim.Optimizer,
+    generator: torch.Generator,
     train_step: Callable[[], float],
     validate: Callable[[], dict[str, float]],
     save_best: Callable[[int, dict[str, float]], None],
-    checkpoint: Callable[[int, float], None],
+    best_path: Path,
     log: TextIO,
     *,
-    step: int,
-    best: float,
+    resume: bool,
     start_is_candidate: bool,
     desc: str,
     postfix: dict[str, str] | None = None,
-) -> tuple[int, float]:
-    """Run ``train_step`` (one optimiser step, returning its loss) from ``step``: (step, best).
+) -> None:
+    """Run ``train_step`` (one optimiser step, returning its loss) until ``limits`` stop it.
 
+    ``modules``, ``opt`` and ``generator`` are checkpointed to ``checkpoint.pt`` beside
+    ``best_path`` (what ``save_best`` writes) at each validation; ``resume`` continues from it.
+    If no model was kept (``best_path`` missing at the end), the last one is saved there.
     ``log`` gets one JSON line per step (loss, minutes, and the scores where validated).
     ``postfix``: fixed fields shown on the progress bar beside the latest ``val_ms``.
     """
+    checkpoint_path = best_path.with_name('checkpoint.pt')
+    step, best = 0, -1.0
+    if resume and checkpoint_path.is_file():
+        step, best = restore_training(checkpoint_path, modules, opt, generator)
     if start_is_candidate and step == 0:
         scores = validate()
         best = scores['val_ms']
@@ -87,9 +100,10 @@ def run_keep_best(
             if keeps(scores, best, limits.guard_floor):
                 best = scores['val_ms']
                 save_best(step, scores)
-            checkpoint(step, best)
+            save_training(checkpoint_path, modules, opt, generator, step, best)
             bar.set_postfix(val_ms=f'{scores["val_ms"]:.3f}', **(postfix or {}))
         log.write(json.dumps(record) + '\n')
         log.flush()
     bar.close()
-    return step, best
+    if not best_path.is_file():
+        save_best(step, {'val_ms': best})

@@ -38,7 +38,6 @@ import torch.nn.functional as F  # noqa: N812
 from skd_ros.nn.saliency import LAYERS
 from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
-from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.context_loop import random_yaw
 from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores
 from skd_ros.train.skd_data import (
@@ -237,10 +236,6 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     labels = cloud_labels(train, labels)
     weights = draw_weights(train, cfg.rehearsal)
     generator = torch.Generator().manual_seed(cfg.seed)
-    step, best = 0, -1.0
-    ckpt_path = out / 'checkpoint.pt'
-    if resume and ckpt_path.is_file():
-        step, best = restore_training(ckpt_path, {'net': net}, opt, generator)
     info = {
         'layer': layer,
         'layer_sweep_val_ms': sweep,
@@ -283,20 +278,20 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
     def save_best(at: int, scores: dict[str, float]) -> None:
         net.save(out / 'skd.pt', sha, step=at, seed=cfg.seed, **scores, **info)
 
-    step, best = run_keep_best(
+    run_keep_best(
         LoopLimits.of(cfg, start),
+        {'net': net},
+        opt,
+        generator,
         train_step,
         validate,
         save_best,
-        lambda at, kept: save_training(ckpt_path, {'net': net}, opt, generator, at, kept),
+        out / 'skd.pt',
         log,
-        step=step,
-        best=best,
+        resume=resume,
         start_is_candidate=cfg.init_weights is not None,
         desc='skd',
     )
-    if not (out / 'skd.pt').is_file():
-        save_best(step, {'val_ms': best})
     return out
 
 
