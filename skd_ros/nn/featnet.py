@@ -402,9 +402,11 @@ def _linear(
     """``F.linear`` (then ReLU); bf16 on a CPU runs oneDNN's fused kernel (same values, ~1.8x).
 
     MKL's bf16 ``addmm`` first copies the bias into the output and the ReLU is another pass;
-    oneDNN adds both inside the matrix product. fp32 and CUDA keep ``F.linear``.
+    oneDNN adds both inside the matrix product. fp32, CUDA, and CPUs without bf16 matrix
+    instructions (where oneDNN has no bf16 kernel, e.g. AVX2 only) keep ``F.linear``.
     """
-    if _ONEDNN_LINEAR is not None and x.dtype == torch.bfloat16 and x.device.type == 'cpu':
+    if (_ONEDNN_LINEAR is not None and x.dtype == torch.bfloat16 and x.device.type == 'cpu'
+            and _cpu_has_bf16()):  # fmt: skip
         return _ONEDNN_LINEAR(x, wb[0], wb[1], 'relu' if relu else 'none', [], '')
     y = F.linear(x, *wb)
     return F.relu(y, inplace=True) if relu else y
