@@ -164,6 +164,8 @@ def test_scenes_are_deterministic_and_distinct():
 def test_every_point_lies_on_the_world_at_its_scans_pose(sensor, world, rig):
     """Exact poses: rays from a scan's pose towards its noise-free points hit them (< 0.1 mm).
 
+    The test's rays are float32: one grazing a face can land farther off (0.15 mm at 25 m, one
+    of 20,340 os0-128 rays on an AVX2-only CPU), so 0.1 mm holds for 99.9 % and 1 mm for all.
     And `Sequence.poses` are those world poses relative to scan 0's.
     """
     config = SequenceConfig(seed=6, n_scans=2, sensor=sensor, world=world, rig=rig,
@@ -181,7 +183,8 @@ def test_every_point_lies_on_the_world_at_its_scans_pose(sensor, world, rig):
         origin = np.broadcast_to(world_pose[k, :3, 3], dirs.shape)
         rays = o3d.core.Tensor(np.concatenate([origin, dirs], 1).astype(np.float32))
         hit = scene.cast_rays(rays)['t_hit'].numpy()
-        assert len(xyz) > 1000 and np.abs(hit - distance).max() < 1e-4
+        error = np.abs(hit - distance)
+        assert len(xyz) > 1000 and np.quantile(error, 0.999) < 1e-4 and error.max() < 1e-3
         np.testing.assert_allclose(sequence.poses[k], np.linalg.inv(world_pose[0]) @ world_pose[k],
                                    atol=1e-9)  # fmt: skip
 
