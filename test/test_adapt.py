@@ -8,6 +8,7 @@ the project's readers; training runs real steps (few, on small clouds: TINY).
 import json
 import math
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ from skd_ros.registration import pose_errors
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
 from skd_ros.train import adapt, adapt_data
+from skd_ros.train.keep_best import keeps, outweighs
 from skd_ros.train.skd_data import (
     REHEARSAL_ORIGIN,
     SkdDataConfig,
@@ -347,11 +349,26 @@ def test_skd_cache_describes_each_scan_once_and_rehearses_the_shipped_streams(wa
     assert draw_weights(train, 0.0) is None and draw_weights(train[:10], 0.2) is None
 
 
+def test_a_fine_tune_replaces_its_start_only_for_more_gain_than_guard_loss():
+    """The keep rule on the walk300_s7 student's log: +1.3 % on validation, -3.9 % on the guard."""
+    start = {'val_ms': 0.319, 'guard_ms': 0.334}
+    floor = 0.318
+    assert not keeps({'val_ms': 0.323, 'guard_ms': 0.321}, 0.319, floor, start), 'more lost'
+    assert keeps({'val_ms': 0.323, 'guard_ms': 0.321}, 0.319, floor), 'no start: floor alone'
+    assert keeps({'val_ms': 0.357, 'guard_ms': 0.321}, 0.319, floor, start), '+12 % > -3.9 %'
+    assert keeps({'val_ms': 0.330, 'guard_ms': 0.340}, 0.319, floor, start), 'the guard rose'
+    assert not keeps({'val_ms': 0.357, 'guard_ms': 0.317}, 0.319, floor, start), 'under the floor'
+    assert not keeps({'val_ms': 0.357, 'guard_ms': 0.334}, 0.360, floor, start), 'not the best'
+    assert keeps({'val_ms': 0.357}, 0.319, floor, {'val_ms': 0.319}), 'no guard: the best alone'
+    assert outweighs(0.2, 0.0, 0.1, 0.3), 'a start scoring 0 is beaten'
+
+
 def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
     """SKD's fine-tune keeps a better checkpoint only while it scores >= the floor on the guard.
 
-    The same run twice: without a floor it keeps its best validation step; with a floor no
-    step can reach, it keeps the shipped start (step 0).
+    The same run twice: without a floor it keeps the best validation step whose gain over the
+    start outweighs its guard loss, judged against the start across a resume (run to step 8,
+    then to 16); with a floor no step can reach, it keeps the shipped start (step 0).
     """
     recording = adapt_data.read_recording(walk, None, 1000)
     with open_dataset(walk, pose_topic='/ground_truth/odom') as dataset:
@@ -364,17 +381,21 @@ def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
     guard = adapt_data.write_guard_cache(data, tmp_path / 'guard', 2)
     blobs = load_pairs(guard)
     assert len(blobs) == 2 and all(b['origin'].startswith('guard:') for b in blobs)
-    kept = {}
     for floor in (0.0, 1.01):
         run = SkdTrainConfig(init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(tmp_path / str(floor)),
                              data=data, lr=0.02, context_lr=0.005, max_steps=16, val_every=1,
                              val_k=16, guard=str(guard), guard_floor=floor, threads=1)  # fmt: skip
-        train_skd(run)
+        train_skd(replace(run, max_steps=8))
+        train_skd(run, resume=True)
         rows = [json.loads(line) for line in (tmp_path / str(floor) / 'log.jsonl').open()]
         scored = [row for row in rows if 'val_ms' in row]
         assert [row['step'] for row in scored] == list(range(17))
         assert all(0.0 <= row['guard_ms'] <= 1.0 for row in scored)
-        kept[floor] = SkdNet.load(tmp_path / str(floor) / 'skd.pt').metadata['step']
-        best = max(scored, key=lambda row: row['val_ms'])  # the first of equals, as the loop
-        assert kept[floor] == (best['step'] if floor == 0.0 else 0)
-    assert kept[0.0] > 0, 'the unguarded run kept a step past the start: the test can fail'
+        kept = SkdNet.load(tmp_path / str(floor) / 'skd.pt').metadata['step']
+        best = scored[0]
+        for row in scored[1:]:  # the loop's choice, against the step-0 start
+            if keeps(row, best['val_ms'], floor, scored[0]):
+                best = row
+        assert kept == (best['step'] if floor == 0.0 else 0)
+        if floor == 0.0:  # after the resume a step beat the start: the loop had to judge it
+            assert max(row['val_ms'] for row in scored[9:]) > scored[0]['val_ms']

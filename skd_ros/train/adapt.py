@@ -17,7 +17,8 @@
    1 m and range x tan ``skd_angular_deg`` of its place) and the default
    detector's student distilled from that SKD (``fast_loop``); none may forget: each keeps a
    tuned model only while its matching score on the forgetting guard's simulated pairs
-   (``write_guard_cache``) stays within ``forget_tolerance`` of the shipped weights';
+   (``write_guard_cache``) stays within ``forget_tolerance`` of the shipped weights' and its
+   gain on validation exceeds its loss there (``keep_best.outweighs``);
 4. report (``skd_ros.train.adapt_report``): shipped vs adapted weights on the held-out pairs,
    ``results.json``, ``report.md``, ``MODEL_CARD.md``; then ``<out>.partial`` becomes ``<out>``.
 
@@ -83,6 +84,7 @@ from skd_ros.train.fast_loop import (
     train_fast,
 )
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
+from skd_ros.train.keep_best import outweighs
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_pairs
 from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
@@ -481,7 +483,7 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
     VLP-16 walk, 0.233 -> 0.188 in one 30-minute run, 0.216 -> 0.227 in another); and it
     must not forget: the shipped SKD on its descriptors of the guard's pairs must score within
     ``forget_tolerance`` of the shipped SKD on the shipped ones (whose floor SKD's fine-tune
-    keeps to, ``guard['skd_floor']``).
+    keeps to, ``guard['skd_floor']``), and gain more on validation than it loses there.
     """
     chosen = list(data.val_pairs)
     chosen = chosen[:: max(1, len(chosen) // FEATNET_VAL_PAIRS)][:FEATNET_VAL_PAIRS]
@@ -506,7 +508,9 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
         for name, weights in candidates.items()
     }
     floor = (1 - config.forget_tolerance) * guard['shipped']
-    better = scores['fine-tuned'] > scores['shipped'] and guard['fine-tuned'] >= floor
+    better = (scores['fine-tuned'] > scores['shipped'] and guard['fine-tuned'] >= floor
+              and outweighs(scores['fine-tuned'], scores['shipped'],
+                            guard['fine-tuned'], guard['shipped']))  # fmt: skip
     kept = 'fine-tuned' if better else 'shipped'
     shutil.copyfile(candidates[kept], work / 'featnet.pt')
     return {'val_pairs': len(pairs), 'matching_score_1m': scores, 'kept': kept,

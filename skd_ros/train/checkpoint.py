@@ -48,10 +48,15 @@ def save_training(
     generator: torch.Generator,
     step: int,
     best: float,
+    extra: dict[str, Any] | None = None,
 ) -> None:
-    """Checkpoint a training loop: its ``modules`` by name, optimizer, RNG, step and best score."""
+    """Checkpoint a training loop: its ``modules`` by name, optimizer, RNG, step and best score.
+
+    ``extra``: plain data the loop needs back on resume (``restore_training`` returns it).
+    """
     state = {name: module.state_dict() for name, module in modules.items()}
-    state.update(opt=opt.state_dict(), step=step, best=best, generator=generator.get_state())
+    state.update(opt=opt.state_dict(), step=step, best=best, generator=generator.get_state(),
+                 extra=extra or {})  # fmt: skip
     save_checkpoint(state, path)
 
 
@@ -60,11 +65,11 @@ def restore_training(
     modules: dict[str, torch.nn.Module],
     opt: torch.optim.Optimizer,
     generator: torch.Generator,
-) -> tuple[int, float]:
-    """Load what ``save_training`` wrote into the loop's objects; return (step, best)."""
+) -> tuple[int, float, dict[str, Any]]:
+    """Load what ``save_training`` wrote into the loop's objects; return (step, best, extra)."""
     state = load_checkpoint(path)
     for name, module in modules.items():
         module.load_state_dict(state[name])
     opt.load_state_dict(state['opt'])
     generator.set_state(state['generator'])
-    return state['step'], state['best']
+    return state['step'], state['best'], state.get('extra', {})

@@ -73,7 +73,7 @@ def train_context(cfg: ContextTrainConfig, resume: bool = False) -> Path:
     step, best = 0, float('inf')
     ckpt_path = out / 'checkpoint.pt'
     if resume and ckpt_path.is_file():
-        step, best = restore_training(ckpt_path, modules, opt, generator)
+        step, best, _ = restore_training(ckpt_path, modules, opt, generator)
 
     def loss_of(cloud: dict, augment: bool) -> torch.Tensor:
         xyz = random_yaw(cloud['xyz'], generator) if augment else cloud['xyz']

@@ -2,9 +2,10 @@
 
 Every ``val_every`` steps (and at the last one) the model is validated; it is kept
 (``save_best``) when its validation matching score beats the best so far while it holds the
-guard's floor (``keeps``), and the run is checkpointed, so a stopped run resumes from its last
-validation. With ``start_is_candidate`` the starting model is validated and kept
-before the first step: a fine-tune that never beats it keeps it.
+guard's floor and gains more on validation than it loses on the guard (``keeps``), and the run
+is checkpointed, so a stopped run resumes from its last validation. With ``start_is_candidate``
+the starting model is validated and kept before the first step: a fine-tune that never beats it
+keeps it.
 """
 
 from __future__ import annotations
@@ -49,9 +50,33 @@ def validation_scores(
     return scores
 
 
-def keeps(scores: dict[str, float], best: float, guard_floor: float) -> bool:
-    """Whether a checkpoint beats ``best`` on validation and holds the guard's floor."""
-    return scores['val_ms'] > best and scores.get('guard_ms', math.inf) >= guard_floor
+def outweighs(val: float, val_start: float, guard: float, guard_start: float) -> bool:
+    """Whether a model's relative validation gain over its start exceeds its relative guard loss.
+
+    A fine-tune replaces the model it started from only on more evidence for the user's data
+    than against it on the guard's: on a simulated VLP-16 walk a student gaining 1.3 % on
+    validation while its guard fell 3.9 % lost 17.5 % on kitti00. A start scoring 0 is beaten.
+    """
+    if val_start <= 0 or guard_start <= 0:
+        return True
+    return val / val_start - 1 > 1 - guard / guard_start
+
+
+def keeps(
+    scores: dict[str, float],
+    best: float,
+    guard_floor: float,
+    start: dict[str, float] | None = None,
+) -> bool:
+    """Whether a checkpoint beats ``best`` on validation and holds the guard's floor.
+
+    With the ``start`` model's scores and a guard, its gain must also outweigh its guard loss.
+    """
+    if scores['val_ms'] <= best or scores.get('guard_ms', math.inf) < guard_floor:
+        return False
+    if start is None or 'guard_ms' not in scores or 'guard_ms' not in start:
+        return True
+    return outweighs(scores['val_ms'], start['val_ms'], scores['guard_ms'], start['guard_ms'])
 
 
 def run_keep_best(
@@ -79,14 +104,15 @@ def run_keep_best(
     ``postfix``: fixed fields shown on the progress bar beside the latest ``val_ms``.
     """
     checkpoint_path = best_path.with_name('checkpoint.pt')
-    step, best = 0, -1.0
+    step, best, extra = 0, -1.0, {}
     if resume and checkpoint_path.is_file():
-        step, best = restore_training(checkpoint_path, modules, opt, generator)
+        step, best, extra = restore_training(checkpoint_path, modules, opt, generator)
+    start_scores = extra.get('start')
     if start_is_candidate and step == 0:
-        scores = validate()
-        best = scores['val_ms']
-        save_best(0, scores)
-        log.write(json.dumps({'step': 0, **scores}) + '\n')
+        start_scores = validate()
+        best = start_scores['val_ms']
+        save_best(0, start_scores)
+        log.write(json.dumps({'step': 0, **start_scores}) + '\n')
     bar = tqdm(total=limits.max_steps, initial=step, desc=desc)
     while step < limits.max_steps and time.monotonic() - limits.start < 60 * limits.max_minutes:
         loss = train_step()
@@ -97,10 +123,11 @@ def run_keep_best(
         if step % limits.val_every == 0 or step == limits.max_steps:
             scores = validate()
             record.update(scores)
-            if keeps(scores, best, limits.guard_floor):
+            if keeps(scores, best, limits.guard_floor, start_scores):
                 best = scores['val_ms']
                 save_best(step, scores)
-            save_training(checkpoint_path, modules, opt, generator, step, best)
+            save_training(checkpoint_path, modules, opt, generator, step, best,
+                          {'start': start_scores} if start_scores else None)  # fmt: skip
             bar.set_postfix(val_ms=f'{scores["val_ms"]:.3f}', **(postfix or {}))
         log.write(json.dumps(record) + '\n')
         log.flush()
