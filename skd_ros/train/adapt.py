@@ -501,16 +501,21 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
         row = evaluate_pairs(pairs, evaluation)['detectors']['featnet'][str(config.num_keypoints)]
         scores[name] = row['matching_score_1m']
     skd = SkdNet.load(DEFAULT_SKD_WEIGHTS)
-    guard = {
+    contenders = list(candidates) if scores['fine-tuned'] > scores['shipped'] else ['shipped']
+    guard = {  # a fine-tune that lost on validation is not described on the guard's pairs
         name: skd_matching_score(
-            skd, load_pairs(_guard_folder(config, work, weights)), config.num_keypoints
+            skd, load_pairs(_guard_folder(config, work, candidates[name])), config.num_keypoints
         )
-        for name, weights in candidates.items()
+        for name in contenders
     }
     floor = (1 - config.forget_tolerance) * guard['shipped']
-    better = (scores['fine-tuned'] > scores['shipped'] and guard['fine-tuned'] >= floor
-              and outweighs(scores['fine-tuned'], scores['shipped'],
-                            guard['fine-tuned'], guard['shipped']))  # fmt: skip
+    better = (
+        'fine-tuned' in guard
+        and guard['fine-tuned'] >= floor
+        and outweighs(
+            scores['fine-tuned'], scores['shipped'], guard['fine-tuned'], guard['shipped']
+        )
+    )
     kept = 'fine-tuned' if better else 'shipped'
     shutil.copyfile(candidates[kept], work / 'featnet.pt')
     return {'val_pairs': len(pairs), 'matching_score_1m': scores, 'kept': kept,
