@@ -216,7 +216,10 @@ def test_infer_in_bf16_stays_close_to_fp32():
     assert float(angle.median()) < math.radians(1.0)
 
 
-@pytest.mark.skipif(featnet._ONEDNN_LINEAR is None, reason='torch built without oneDNN')
+@pytest.mark.skipif(
+    featnet._ONEDNN_LINEAR is None,
+    reason='no oneDNN bf16 kernel: torch without oneDNN or a CPU without bf16',
+)
 def test_fused_bf16_linear_gives_the_values_of_linear_then_relu():
     """The oneDNN kernel of ``FeatNet.infer``'s bf16 layers is a speed-up only."""
     gen = torch.Generator().manual_seed(3)

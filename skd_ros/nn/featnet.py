@@ -386,7 +386,13 @@ class _EvalWeights:
 
 
 def _onednn_linear():
-    """Return oneDNN's fused linear (+ pointwise) op, or None where torch lacks it."""
+    """Return oneDNN's fused linear (+ pointwise) op, or None where torch lacks it.
+
+    None too on a CPU without bf16 matrix instructions (e.g. AVX2 only): oneDNN has no bf16
+    kernel there and the op raises.
+    """
+    if not _cpu_has_bf16():
+        return None
     try:
         return torch.ops.mkldnn._linear_pointwise.default
     except (AttributeError, RuntimeError):
@@ -402,11 +408,10 @@ def _linear(
     """``F.linear`` (then ReLU); bf16 on a CPU runs oneDNN's fused kernel (same values, ~1.8x).
 
     MKL's bf16 ``addmm`` first copies the bias into the output and the ReLU is another pass;
-    oneDNN adds both inside the matrix product. fp32, CUDA, and CPUs without bf16 matrix
-    instructions (where oneDNN has no bf16 kernel, e.g. AVX2 only) keep ``F.linear``.
+    oneDNN adds both inside the matrix product. fp32, CUDA, and CPUs without the op
+    (``_onednn_linear``) keep ``F.linear``.
     """
-    if (_ONEDNN_LINEAR is not None and x.dtype == torch.bfloat16 and x.device.type == 'cpu'
-            and _cpu_has_bf16()):  # fmt: skip
+    if _ONEDNN_LINEAR is not None and x.dtype == torch.bfloat16 and x.device.type == 'cpu':
         return _ONEDNN_LINEAR(x, wb[0], wb[1], 'relu' if relu else 'none', [], '')
     y = F.linear(x, *wb)
     return F.relu(y, inplace=True) if relu else y
