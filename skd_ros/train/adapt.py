@@ -18,7 +18,7 @@
    detector's student distilled from that SKD (``fast_loop``); none may forget: each keeps a
    tuned model only while its matching score on the forgetting guard's simulated pairs
    (``write_guard_cache``) stays within ``forget_tolerance`` of the shipped weights' and its
-   gain on validation exceeds its loss there (``keep_best.outweighs``);
+   gain on validation exceeds its loss there (``keep_best.keeps``);
 4. report (``skd_ros.train.adapt_report``): shipped vs adapted weights on the held-out pairs,
    ``results.json``, ``report.md``, ``MODEL_CARD.md``; then ``<out>.partial`` becomes ``<out>``.
 
@@ -84,7 +84,7 @@ from skd_ros.train.fast_loop import (
     train_fast,
 )
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
-from skd_ros.train.keep_best import outweighs
+from skd_ros.train.keep_best import keeps
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_pairs
 from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
@@ -501,21 +501,16 @@ def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
         row = evaluate_pairs(pairs, evaluation)['detectors']['featnet'][str(config.num_keypoints)]
         scores[name] = row['matching_score_1m']
     skd = SkdNet.load(DEFAULT_SKD_WEIGHTS)
-    contenders = list(candidates) if scores['fine-tuned'] > scores['shipped'] else ['shipped']
+    won = scores['fine-tuned'] > scores['shipped']
     guard = {  # a fine-tune that lost on validation is not described on the guard's pairs
         name: skd_matching_score(
             skd, load_pairs(_guard_folder(config, work, candidates[name])), config.num_keypoints
         )
-        for name in contenders
+        for name in (candidates if won else ['shipped'])
     }
     floor = (1 - config.forget_tolerance) * guard['shipped']
-    better = (
-        'fine-tuned' in guard
-        and guard['fine-tuned'] >= floor
-        and outweighs(
-            scores['fine-tuned'], scores['shipped'], guard['fine-tuned'], guard['shipped']
-        )
-    )
+    ms = {name: {'val_ms': scores[name], 'guard_ms': guard[name]} for name in guard}
+    better = won and keeps(ms['fine-tuned'], scores['shipped'], floor, ms['shipped'])
     kept = 'fine-tuned' if better else 'shipped'
     shutil.copyfile(candidates[kept], work / 'featnet.pt')
     return {'val_pairs': len(pairs), 'matching_score_1m': scores, 'kept': kept,
