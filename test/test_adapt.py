@@ -328,9 +328,10 @@ def test_skd_cache_describes_each_scan_once_and_rehearses_the_shipped_streams(wa
     assert len(list(folder.glob('scan_*.pt'))) == 12 + 2, 'scans 0, 3, ..., 33 and 35, 39'
     train, val = load_cache(folder)
     origins = [p['origin'] for p in train]
-    assert origins[:10] == [f'{walk}:{i}-{i + 6}' for i in range(0, 30, 3)]
+    assert origins[:10] == [f'{walk}:{i}-{j}' for i, j in adapt_data.spread_order(pairs)]
     assert all(o.startswith(REHEARSAL_ORIGIN) for o in origins[10:]) and len(origins) == 13
-    assert train[0]['source'] is train[2]['target'], 'scan 6: one cloud for its two pairs'
+    assert origins[:2] == [f'{walk}:0-6', f'{walk}:6-12']
+    assert train[0]['source'] is train[1]['target'], 'scan 6: one cloud for its two pairs'
 
     def misfit(transform: torch.Tensor) -> float:  # median gap of scan 6 on scan 0, moved so
         moved = train[0]['source']['cloud'] @ transform[:3, :3].T + transform[:3, 3]
@@ -347,6 +348,24 @@ def test_skd_cache_describes_each_scan_once_and_rehearses_the_shipped_streams(wa
     assert torch.allclose(weights[10:].sum(), torch.tensor(0.2)) and len(weights) == 13
     assert torch.allclose(weights.sum(), torch.tensor(1.0))
     assert draw_weights(train, 0.0) is None and draw_weights(train[:10], 0.2) is None
+
+
+def test_an_skd_cache_cut_short_spans_the_recording(walk, tmp_path):
+    """Out of time after 4 of 10 pairs, the cache holds pairs from the walk's start to its end.
+
+    In the pairs' own order the 4 would be scans 0-15 of 0-33; coarse to fine they reach 24,
+    and every training pair is in the order once.
+    """
+    recording = adapt_data.read_recording(walk, None, 1000)
+    pairs = {(i, i + 6): np.eye(4) for i in range(0, 30, 3)}
+    order = adapt_data.spread_order(pairs)
+    assert sorted(order) == sorted(pairs)
+    assert order[:5] == [(0, 6), (6, 12), (12, 18), (18, 24), (24, 30)]
+    data = SkdDataConfig(featnet_weights=str(DEFAULT_WEIGHTS), cache=str(tmp_path),
+                         num_candidates=64, threads=1)  # fmt: skip
+    assert adapt_data.write_skd_cache(recording, pairs, {}, data, 0.0, 4) == 4
+    described = sorted(int(path.stem[5:]) for path in cache_dir(data).glob('scan_*.pt'))
+    assert described == [0, 6, 12, 18, 24]
 
 
 def test_a_fine_tune_replaces_its_start_only_for_more_gain_than_guard_loss():

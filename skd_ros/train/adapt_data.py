@@ -450,10 +450,12 @@ def write_skd_cache(
     random yaw of its own (``scan_yaw``: every pair is then turned, as the report's pairs are),
     and a pair's file names its two scans, so the cost is the scans' (a 300-scan walk: ~2000
     pairs of ~250 scans, one 3DFeat-Net pass each), not the pairs'. Training files hold
-    ``pairs``, then ``rehearsal_pairs`` simulated pairs of the ``REHEARSAL_STREAMS`` (origin
-    ``REHEARSAL_ORIGIN``: SKD draws them at its ``rehearsal`` rate); validation files (every
-    fifth, ``cache_index``) hold ``val_pairs`` while they last. At least ``min_pairs`` are
-    written whatever the time; existing files are kept (resume). Returns the pairs cached.
+    ``pairs`` in ``spread_order`` (a deadline cuts the density, not the span, of the
+    recording SKD trains on), then ``rehearsal_pairs`` simulated pairs of the
+    ``REHEARSAL_STREAMS`` (origin ``REHEARSAL_ORIGIN``: SKD draws them at its ``rehearsal``
+    rate); validation files (every fifth, ``cache_index``) hold ``val_pairs`` while they last.
+    At least ``min_pairs`` are written whatever the time; existing files are kept (resume).
+    Returns the pairs cached.
     """
     torch.set_num_threads(data.threads)
     out = cache_dir(data)
@@ -471,7 +473,8 @@ def write_skd_cache(
     def running() -> bool:
         return done < min_pairs or time.monotonic() <= deadline
 
-    scans, val_scans = iter(pairs.items()), iter(val_pairs.items())
+    scans = iter([(pair, pairs[pair]) for pair in spread_order(pairs)])
+    val_scans = iter(val_pairs.items())
     done = k = 0
     total = len(pairs) + len(val_pairs) + rehearsal_pairs
     with tqdm(desc='skd cache', unit='pair', total=total) as bar:
@@ -509,6 +512,23 @@ def write_skd_cache(
             done += 1
             bar.update()
     return done
+
+
+def spread_order(pairs: PairTransforms) -> list[tuple[int, int]]:
+    """Order the pairs as a time-limited cache describes them: the whole recording first.
+
+    The pairs' scans, in recording order, are ranked coarse to fine (the first, then every
+    2^L-th, then those halfway between, ...); a pair comes when its later-ranked scan does. Any
+    prefix of the order spans the recording at the density it could afford, where the pairs'
+    own order (by first scan) would cover its start alone (a 300-scan walk on a slow CPU: the
+    first 15 %, session 12).
+    """
+    scans = sorted({n for pair in pairs for n in pair})
+    coarseness = [len(scans).bit_length()]  # the first scan, then by trailing zero bits
+    coarseness += [(p & -p).bit_length() for p in range(1, len(scans))]
+    ranked = sorted(range(len(scans)), key=lambda p: (-coarseness[p], p))
+    rank = {scans[p]: r for r, p in enumerate(ranked)}
+    return sorted(pairs, key=lambda pair: max(rank[pair[0]], rank[pair[1]]))
 
 
 def scan_yaw(seed: int, n: int) -> np.ndarray:
