@@ -11,6 +11,8 @@ as in 3DFeat-Net's ``fig4_step1.m`` and USIP's ``eval_rep.m``.
   reference concatenates the errors of every pair): fraction of errors ``< d``.
 - Relative repeatability (USIP): per pair, the fraction of anchor keypoints whose nearest warped
   keypoint of the other cloud is ``< 0.5`` m (no overlap mask); the mean over pairs.
+- Change of a pooled score between two methods on the same pairs (``pooled_change``): the
+  relative change and a paired bootstrap interval over the pairs.
 - Registration table: success is ``RTE <= 2 m`` and geodesic ``RRE <= 5 deg``; RTE/RRE mean and
   std (``ddof=1`` as MATLAB's ``std``) over successes; iterations and inlier ratio averaged over
   successes (as USIP's ``evaluate_kitti.m``); ``None`` where there is nothing to average.
@@ -27,6 +29,7 @@ REPEATABILITY_RADIUS_M = 0.5
 MATCHING_THRESHOLDS_M = np.round(np.arange(1, 101) * 0.1, 1)
 SUCCESS_RTE_M = 2.0
 SUCCESS_RRE_DEG = 5.0
+BOOTSTRAP_DRAWS = 2000
 
 
 def overlap_mask(
@@ -73,6 +76,38 @@ def matching_curve(
 def matching_score(errors: np.ndarray, threshold: float = 1.0) -> float:
     """Return the headline score: the fraction of (pooled) match errors below ``threshold``."""
     return matching_curve(errors, np.array([threshold]))[float(threshold)]
+
+
+def pooled_change(
+    before: tuple[np.ndarray, np.ndarray],
+    after: tuple[np.ndarray, np.ndarray],
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, float] | None:
+    """Relative change of a pooled rate, sum(hits) / sum(counts), and its bootstrap interval.
+
+    ``before`` and ``after``: per-pair ``(hits, counts)`` of the same pairs, in the same order.
+    The pairs are drawn with replacement, the same draws for both, so the ``level`` interval
+    says how much the change rests on which pairs were held out (on 40 pairs, a few places can
+    move a matching score by several per cent). None when ``before`` has no hits.
+    """
+    (hits0, n0), (hits1, n1) = (
+        (np.asarray(h, dtype=np.float64), np.asarray(n, dtype=np.float64))
+        for h, n in (before, after)
+    )
+    if not n0.shape == n1.shape == hits0.shape == hits1.shape:
+        raise ValueError(f'pooled_change: per-pair shapes differ: {hits0.shape}, {n0.shape}, '
+                         f'{hits1.shape}, {n1.shape}')  # fmt: skip
+    if hits0.sum() == 0:
+        return None
+    draws = np.random.default_rng(seed).integers(0, len(n0), size=(BOOTSTRAP_DRAWS, len(n0)))
+    with np.errstate(divide='ignore', invalid='ignore'):
+        rate0 = hits0[draws].sum(axis=1) / n0[draws].sum(axis=1)
+        rate1 = hits1[draws].sum(axis=1) / n1[draws].sum(axis=1)
+        changes = rate1 / rate0 - 1.0
+    low, high = np.nanquantile(changes, [(1.0 - level) / 2, (1.0 + level) / 2])
+    change = (hits1.sum() / max(n1.sum(), 1.0)) / (hits0.sum() / n0.sum()) - 1.0
+    return {'relative': float(change), 'low': float(low), 'high': float(high), 'level': level}
 
 
 def repeatability(

@@ -124,6 +124,10 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
         changes = adapted['registration_changes']
         change = adapted['registration']['successes'] - shipped['registration']['successes']
         assert change == len(changes['gained']) - len(changes['lost']), detector
+        ms = adapted['matching_change']  # the same pooled score, from the per-pair rows
+        if ms is not None:
+            ratio = adapted['matching_score_1m'] / shipped['matching_score_1m'] - 1
+            assert ms['relative'] == pytest.approx(ratio) and ms['low'] <= ratio <= ms['high']
         assert f'- {detector}: lost ' in report
     guard = results['guard']  # what each kept model scores on the forgetting guard's pairs
     assert guard['pairs'] == 2 and 'Forgetting guard' in report

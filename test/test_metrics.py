@@ -9,6 +9,7 @@ from skd_ros.metrics import (
     matching_errors,
     matching_score,
     overlap_mask,
+    pooled_change,
     registration_table,
     repeatability,
 )
@@ -90,3 +91,24 @@ def test_registration_table_thresholds_are_inclusive_and_empty_is_none():
     assert table['success_rate'] == 1.0 and table['rte_m']['std'] is None
     none = registration_table([2.01], [1.0], [10], [0.5])
     assert none['success_rate'] == 0.0 and none['rte_m']['mean'] is None
+
+
+def test_pooled_change_interval_says_whether_the_pairs_agree():
+    """A gain every pair shares has a tight interval; one carried by a single pair spans 0."""
+    counts = np.full(20, 250.0)
+    before = (np.full(20, 40.0), counts)
+    everywhere = pooled_change(before, (np.full(20, 48.0), counts))
+    assert everywhere['relative'] == pytest.approx(0.2)
+    assert everywhere['low'] == pytest.approx(0.2) and everywhere['high'] == pytest.approx(0.2)
+    one_place = np.full(20, 40.0)
+    one_place[7] = 200.0  # the same +160 hits (+20 % pooled), all in one pair
+    alone = pooled_change(before, (one_place, counts))
+    assert alone['relative'] == pytest.approx(0.2)
+    assert alone['low'] == pytest.approx(0.0) and alone['high'] > 0.4
+    noisy = np.where(np.arange(20) % 2 == 0, 30.0, 50.0)  # pairs up and down, no change pooled
+    mixed = pooled_change(before, (noisy, counts))
+    assert mixed['relative'] == pytest.approx(0.0) and mixed['low'] < -0.05 < 0.05 < mixed['high']
+    assert mixed == pooled_change(before, (noisy, counts)), 'seeded'
+    assert pooled_change((np.zeros(20), counts), before) is None, 'nothing matched before'
+    with pytest.raises(ValueError, match='shapes differ'):
+        pooled_change(before, (np.full(19, 48.0), counts[:19]))

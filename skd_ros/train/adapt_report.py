@@ -9,7 +9,9 @@
   The reference transforms are the run's (KISS-ICP odometry refined by ICP per pair, not
   ground truth, unless a poses file was given). Each adapted row names the held-out pairs it
   registers and the shipped weights do not, and the reverse (``registration_changes``): a
-  success count alone hides which places got worse.
+  success count alone hides which places got worse; and its matching score's change over the
+  shipped row with a paired bootstrap interval over the held-out pairs (``matching_change``):
+  on a few dozen pairs, a few places move it by several per cent.
 - ``report_markdown``, ``model_card``: the two Markdown files; both name the poses' source.
 """
 
@@ -26,7 +28,12 @@ import numpy as np  # noqa: E402
 
 from skd_ros.datasets._geometry import pose_to_xyz_quat  # noqa: E402
 from skd_ros.evaluation import EvalPair, EvaluationConfig, evaluate_pairs  # noqa: E402
-from skd_ros.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, registration_success  # noqa: E402
+from skd_ros.metrics import (  # noqa: E402
+    SUCCESS_RRE_DEG,
+    SUCCESS_RTE_M,
+    pooled_change,
+    registration_success,
+)
 from skd_ros.pipeline import PipelineConfig  # noqa: E402
 from skd_ros.registration import RansacConfig  # noqa: E402
 from skd_ros.train.adapt_data import KISS_ICP, Odometry, Recording, poses_name  # noqa: E402
@@ -100,9 +107,28 @@ def evaluate_weights(
             **tuned['detectors'][method][key],
             'registration_changes': {'lost': sorted(before - after),
                                      'gained': sorted(after - before)},
+            'matching_change': matching_change(shipped['detectors'][method][key],
+                                               tuned['detectors'][method][key], seed),
         }  # fmt: skip
     rows['ISS + oriented FPFH (classical)'] = shipped['detectors'][CLASSICAL][key]
     return rows
+
+
+def matching_change(before: dict, after: dict, seed: int) -> dict | None:
+    """MS@1m of the ``after`` summary relative to ``before``'s, 95 % interval, on their pairs.
+
+    From the summaries' per-pair rows (matching score x anchors in the overlap = hits);
+    ``metrics.pooled_change``, None where ``before`` matched nothing.
+    """
+    by_pair = [{row['pair']: row for row in summary['per_pair']} for summary in (before, after)]
+    common = sorted(by_pair[0].keys() & by_pair[1].keys())
+
+    def hits_and_counts(rows: dict) -> tuple[np.ndarray, np.ndarray]:
+        counts = np.array([rows[n]['anchors_in_overlap'] for n in common], dtype=np.float64)
+        scores = np.array([rows[n]['matching_score_1m'] for n in common], dtype=np.float64)
+        return np.rint(scores * counts), counts
+
+    return pooled_change(*(hits_and_counts(rows) for rows in by_pair), seed=seed)
 
 
 def _registered(rows: list[dict], method: str) -> set[tuple[int, int]]:
@@ -133,17 +159,26 @@ def registration_changes(rows: dict[str, dict]) -> str:
 def results_table(rows: dict[str, dict]) -> str:
     """Render ``evaluate_weights``' rows as the before/after Markdown table."""
     lines = [
-        '| method | MS@1m | Rep@0.5m | success | RTE m | RRE deg | inlier ratio |',
-        '|---|---|---|---|---|---|---|',
+        '| method | MS@1m | MS@1m vs shipped (95 % interval) | Rep@0.5m | success | RTE m | '
+        'RRE deg | inlier ratio |',
+        '|---|---|---|---|---|---|---|---|',
     ]
     for name, r in rows.items():
         reg = r['registration']
         lines.append(
-            f'| {name} | {r["matching_score_1m"]:.3f} | {r["repeatability_0.5m"]:.3f} | '
-            f'{reg["successes"]}/{reg["pairs"]} | {_mean(reg["rte_m"], 3)} | '
-            f'{_mean(reg["rre_deg"], 2)} | {_num(reg["inlier_ratio_mean"], 3)} |'
+            f'| {name} | {r["matching_score_1m"]:.3f} | {_change(r.get("matching_change"))} | '
+            f'{r["repeatability_0.5m"]:.3f} | {reg["successes"]}/{reg["pairs"]} | '
+            f'{_mean(reg["rte_m"], 3)} | {_mean(reg["rre_deg"], 2)} | '
+            f'{_num(reg["inlier_ratio_mean"], 3)} |'
         )
     return '\n'.join(lines)
+
+
+def _change(change: dict | None) -> str:
+    if change is None:
+        return ''
+    return (f'{change["relative"]:+.1%} ({change["low"]:+.1%} to {change["high"]:+.1%})'
+            .replace('%', ' %'))  # fmt: skip
 
 
 def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
@@ -160,7 +195,9 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         f'K = {summary["num_keypoints"]} keypoints, {summary["num_candidates"]} candidates, '
         f'RANSAC per the protocol (1 m inliers); success: RTE <= {SUCCESS_RTE_M:g} m and RRE <= '
         f'{SUCCESS_RRE_DEG:g} deg; RTE and RRE are means over successes. `skd_fast` is the '
-        'default detector (`skd_detector`), `skd` the paper\'s.',
+        'default detector (`skd_detector`), `skd` the paper\'s. "MS@1m vs shipped": the '
+        'adapted row\'s relative change, with a 95 % paired bootstrap interval over the '
+        'held-out pairs (how much the change rests on which of them were held out).',
         '',
         results_table(rows),
         '',
