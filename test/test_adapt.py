@@ -25,6 +25,7 @@ from skd_ros.registration import pose_errors
 from skd_ros.tools.simulate import main as simulate_main
 from skd_ros.tools.train import main as train_main
 from skd_ros.train import adapt, adapt_data
+from skd_ros.train.adapt_report import held_out_changes
 from skd_ros.train.keep_best import keeps, outweighs
 from skd_ros.train.skd_data import (
     REHEARSAL_ORIGIN,
@@ -128,7 +129,7 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
         if ms is not None:
             ratio = adapted['matching_score_1m'] / shipped['matching_score_1m'] - 1
             assert ms['relative'] == pytest.approx(ratio) and ms['low'] <= ratio <= ms['high']
-        assert f'- {detector}: lost ' in report
+        assert f'- {detector}: MS@1m ' in report
     guard = results['guard']  # what each kept model scores on the forgetting guard's pairs
     assert guard['pairs'] == 2 and 'Forgetting guard' in report
     for name in ('skd', 'skd_fast'):
@@ -352,6 +353,28 @@ def test_skd_cache_describes_each_scan_once_and_rehearses_the_shipped_streams(wa
     assert torch.allclose(weights[10:].sum(), torch.tensor(0.2)) and len(weights) == 13
     assert torch.allclose(weights.sum(), torch.tensor(1.0))
     assert draw_weights(train, 0.0) is None and draw_weights(train[:10], 0.2) is None
+
+
+def test_the_report_words_a_change_by_its_interval():
+    """Higher / lower only where the interval excludes 0; the pairs lost and gained by name."""
+
+    def row(low: float, high: float, lost: list) -> dict:
+        change = {'relative': (low + high) / 2, 'low': low, 'high': high, 'level': 0.95}
+        return {'matching_change': change,
+                'registration_changes': {'lost': lost, 'gained': []}}  # fmt: skip
+
+    text = held_out_changes({
+        'skd (shipped)': {}, 'skd (adapted)': row(0.017, 0.077, []),
+        'skd_fast (adapted)': row(-0.003, 0.109, [(3, 9)]), 'featnet (adapted)': row(0, 0, []),
+        'iss (adapted)': row(-0.063, -0.016, []),
+    })  # fmt: skip
+    lines = text.splitlines()[1:]
+    assert lines[0] == ('- skd: MS@1m higher, +4.7 % (+1.7 % to +7.7 %); registrations lost '
+                        'none, gained none')  # fmt: skip
+    assert lines[1].startswith('- skd_fast: MS@1m no clear change, +5.3 %')
+    assert lines[1].endswith('registrations lost 3-9, gained none')
+    assert lines[2].startswith('- featnet: MS@1m unchanged on every pair;')
+    assert lines[3].startswith('- iss: MS@1m lower, -4.0 %') and len(lines) == 4
 
 
 def test_an_skd_cache_cut_short_spans_the_recording(walk, tmp_path):

@@ -8,10 +8,10 @@
   ``skd`` and ``featnet``), and ISS keypoints with oriented FPFH + RANSAC as the classical row.
   The reference transforms are the run's (KISS-ICP odometry refined by ICP per pair, not
   ground truth, unless a poses file was given). Each adapted row names the held-out pairs it
-  registers and the shipped weights do not, and the reverse (``registration_changes``): a
-  success count alone hides which places got worse; and its matching score's change over the
-  shipped row with a paired bootstrap interval over the held-out pairs (``matching_change``):
-  on a few dozen pairs, a few places move it by several per cent.
+  registers and the shipped weights do not, and the reverse (a success count alone hides
+  which places got worse), and its matching score's change over the shipped row with a paired
+  bootstrap interval over the held-out pairs (``matching_change``: on a few dozen pairs, a
+  few places move it by several per cent); ``held_out_changes`` words both.
 - ``report_markdown``, ``model_card``: the two Markdown files; both name the poses' source.
 """
 
@@ -141,19 +141,36 @@ def _registered(rows: list[dict], method: str) -> set[tuple[int, int]]:
     }  # fmt: skip
 
 
-def registration_changes(rows: dict[str, dict]) -> str:
-    """One line per adapted detector: the held-out pairs (scans) it lost and gained."""
+def held_out_changes(rows: dict[str, dict]) -> str:
+    """One line per adapted detector: its matching score's change, the pairs lost and gained.
+
+    The change reads "higher" or "lower" only where its 95 % interval excludes 0.
+    """
 
     def scans(pairs: list) -> str:
         return ', '.join(f'{i}-{j}' for i, j in pairs) or 'none'
 
-    lines = ['Held-out pairs (target-source scans) the adapted weights register differently:']
+    lines = ['On the held-out pairs, the adapted weights against the shipped ones (registrations'
+             ' by target-source scans):']  # fmt: skip
     for name, row in rows.items():
         if 'registration_changes' in row:
-            changes = row['registration_changes']
-            lines.append(f'- {name.removesuffix(" (adapted)")}: lost {scans(changes["lost"])}; '
-                         f'gained {scans(changes["gained"])}')  # fmt: skip
+            changes, ms = row['registration_changes'], row['matching_change']
+            lines.append(f'- {name.removesuffix(" (adapted)")}: MS@1m {_direction(ms)}; '
+                         f'registrations lost {scans(changes["lost"])}, gained '
+                         f'{scans(changes["gained"])}')  # fmt: skip
     return '\n'.join(lines)
+
+
+def _direction(change: dict | None) -> str:
+    if change is None:
+        return 'not comparable (the shipped weights matched nothing)'
+    if change['low'] == change['high'] == 0:
+        return 'unchanged on every pair'
+    if change['low'] > 0:
+        return f'higher, {_change_text(change)}'
+    if change['high'] < 0:
+        return f'lower, {_change_text(change)}'
+    return f'no clear change, {_change_text(change)}'
 
 
 def results_table(rows: dict[str, dict]) -> str:
@@ -166,7 +183,7 @@ def results_table(rows: dict[str, dict]) -> str:
     for name, r in rows.items():
         reg = r['registration']
         lines.append(
-            f'| {name} | {r["matching_score_1m"]:.3f} | {_change(r.get("matching_change"))} | '
+            f'| {name} | {r["matching_score_1m"]:.3f} | {_change(r)} | '
             f'{r["repeatability_0.5m"]:.3f} | {reg["successes"]}/{reg["pairs"]} | '
             f'{_mean(reg["rte_m"], 3)} | {_mean(reg["rre_deg"], 2)} | '
             f'{_num(reg["inlier_ratio_mean"], 3)} |'
@@ -174,9 +191,13 @@ def results_table(rows: dict[str, dict]) -> str:
     return '\n'.join(lines)
 
 
-def _change(change: dict | None) -> str:
-    if change is None:
+def _change(row: dict) -> str:
+    if 'matching_change' not in row:  # a shipped or classical row
         return ''
+    return '-' if row['matching_change'] is None else _change_text(row['matching_change'])
+
+
+def _change_text(change: dict) -> str:
     return (f'{change["relative"]:+.1%} ({change["low"]:+.1%} to {change["high"]:+.1%})'
             .replace('%', ' %'))  # fmt: skip
 
@@ -201,7 +222,7 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         '',
         results_table(rows),
         '',
-        registration_changes(rows),
+        held_out_changes(rows),
         '',
         f'Training: {summary["minutes"]["total"]:.1f} min of a {summary["max_minutes"]:g} min '
         f'budget ({_stages(summary["minutes"])}); {summary["train_pairs"]} training pairs, '
