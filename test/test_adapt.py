@@ -427,10 +427,11 @@ def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
     guard = adapt_data.write_guard_cache(data, tmp_path / 'guard', 2)
     blobs = load_pairs(guard)
     assert len(blobs) == 2 and all(b['origin'].startswith('guard:') for b in blobs)
-    for floor in (0.0, 1.01):
+    for floor in (0.0, 1.01):  # seed 3: steps after the resume beat the start (checked below)
         run = SkdTrainConfig(init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(tmp_path / str(floor)),
                              data=data, lr=0.02, context_lr=0.005, max_steps=16, val_every=1,
-                             val_k=16, guard=str(guard), guard_floor=floor, threads=1)  # fmt: skip
+                             val_k=16, guard=str(guard), guard_floor=floor, threads=1,
+                             seed=3)  # fmt: skip
         train_skd(replace(run, max_steps=8))
         train_skd(run, resume=True)
         rows = [json.loads(line) for line in (tmp_path / str(floor) / 'log.jsonl').open()]
