@@ -88,6 +88,7 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     assert state['done'] == ['featnet', 'skd_cache']
     assert state['featnet_choice']['kept'] in ('shipped', 'fine-tuned')
     assert (partial / 'featnet' / 'checkpoint.pt').is_file()
+    featnet_log = (partial / 'featnet' / 'log.jsonl').read_text()
     assert 'exists' in _adapt_fails([walk, '--out', str(out), *TINY])  # neither flag
 
     monkeypatch.undo()
@@ -96,8 +97,9 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     for name in adapt.OUTPUTS:
         assert (out / name).is_file(), name
     assert not any((out / cache).exists() for cache in ('skd_cache', 'fast_cache', 'guard'))
-    steps = [json.loads(line) for line in (out / 'featnet' / 'log.jsonl').read_text().splitlines()]
-    assert [row['step'] for row in steps] == [1, 2], 'the finished stage is not run again'
+    steps = [json.loads(line)['step'] for line in featnet_log.splitlines()]
+    assert steps in ([1], [1, 2]), 'at most --featnet-steps, fewer when its minutes run out'
+    assert (out / 'featnet' / 'log.jsonl').read_text() == featnet_log, 'not run again'
 
     # the weights load in the pipeline: SKD trained for this 3DFeat-Net, the student from SKD
     weights = {
