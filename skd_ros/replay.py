@@ -7,8 +7,11 @@ The pieces ``skd_replay`` is made of, without the command line:
   dataset's scan order, as ``../shared/data/kitti00/pairs_*.txt``), or poses (a bag's pose topic
   matched by header stamp, a KITTI-format poses file in the sensor frame, or the dataset's own
   poses such as a KITTI ``poses.txt``) paired by ``pair_mode``: ``consecutive`` (i, i+1),
-  ``every:N`` (0, N), (N, 2N), ... or ``within:M`` (every i < j whose sensor positions are at most
-  M metres apart). ``T_i_j = P_i^-1 P_j``.
+  ``every:N`` (0, N), (N, 2N), ..., ``within:M`` (every i < j whose sensor positions are at most
+  M metres apart) or ``distance:MIN:MAX`` (every i < j MIN..MAX metres apart: the wide-baseline
+  pairs of relocalisation and loop closure). ``T_i_j = P_i^-1 P_j``. ``max_pairs`` caps the
+  pairs; in ``distance`` mode the kept ones are spread evenly over the sorted distances, so a cap
+  thins the range rather than cutting its far end.
 - ``build_pairs``: ``EvalPair`` list (source yawed at random when ``random_yaw``; seeded).
 - ``references``: field tools run on the same pairs beside the detectors (``kiss-matcher``:
   ``skd_ros.kiss.evaluate_kiss_matcher``); recomputed, not resumed, on ``--resume``.
@@ -87,36 +90,52 @@ class ReplayConfig:
         return self
 
 
-def parse_pair_mode(mode: str) -> tuple[str, float]:
-    """``'consecutive'`` -> ('consecutive', 1); ``'every:N'``; ``'within:M'`` (metres)."""
-    name, _, value = mode.partition(':')
+def parse_pair_mode(mode: str) -> tuple[str, tuple[float, ...]]:
+    """Parse a pair mode into its name and numbers (module docstring).
+
+    ``'consecutive'`` -> ('consecutive', ()); ``'every:N'`` -> ('every', (N,)); ``'within:M'`` ->
+    ('within', (M,)); ``'distance:MIN:MAX'`` -> ('distance', (MIN, MAX)).
+    """
+    name, _, rest = mode.partition(':')
     try:
-        if name == 'consecutive' and not value:
-            return name, 1
-        if name == 'every' and int(value) >= 1:
-            return name, int(value)
-        if name == 'within' and float(value) > 0:
-            return name, float(value)
+        values = tuple(float(v) for v in rest.split(':')) if rest else ()
     except ValueError:
-        pass
-    raise ConfigError(f"pair_mode={mode!r}: expected 'consecutive', 'every:N' (N >= 1) or "
-                      "'within:M' (M > 0 metres)")  # fmt: skip
+        values = None
+    if name == 'consecutive' and values == ():
+        return name, values
+    if name == 'every' and values and len(values) == 1 and values[0] >= 1 and values[0] % 1 == 0:
+        return name, values
+    if name == 'within' and values and len(values) == 1 and values[0] > 0:
+        return name, values
+    if name == 'distance' and values and len(values) == 2 and 0 <= values[0] < values[1]:
+        return name, values
+    raise ConfigError(f"pair_mode={mode!r}: expected 'consecutive', 'every:N' (N >= 1), "
+                      "'within:M' (M > 0 metres) or 'distance:MIN:MAX' (0 <= MIN < MAX "
+                      "metres)")  # fmt: skip
 
 
-def pairs_from_poses(poses: np.ndarray, mode: str) -> list[tuple[int, int, np.ndarray]]:
-    """``(i, j, T_i_j)`` for the pair mode over scans that have a (finite) pose."""
-    name, value = parse_pair_mode(mode)
+def pairs_from_poses(
+    poses: np.ndarray, mode: str, max_pairs: int | None = None
+) -> list[tuple[int, int, np.ndarray]]:
+    """``(i, j, T_i_j)`` for the pair mode over scans that have a (finite) pose, capped."""
+    name, values = parse_pair_mode(mode)
     valid = np.flatnonzero(np.isfinite(poses).all(axis=(1, 2)))
     if name == 'consecutive':
-        index = [(a, b) for a, b in zip(valid[:-1], valid[1:], strict=True)]
+        index = list(zip(valid[:-1], valid[1:], strict=True))
     elif name == 'every':
-        kept = valid[:: int(value)]
-        index = [(a, b) for a, b in zip(kept[:-1], kept[1:], strict=True)]
+        kept = valid[:: int(values[0])]
+        index = list(zip(kept[:-1], kept[1:], strict=True))
     else:
         xyz = poses[valid, :3, 3]
         dist = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
-        a, b = np.nonzero(np.triu(dist <= value, k=1))
+        low, high = (0.0, values[0]) if name == 'within' else values
+        a, b = np.nonzero(np.triu((dist >= low) & (dist <= high), k=1))
+        if name == 'distance' and max_pairs is not None and len(a) > max_pairs:
+            by_distance = np.argsort(dist[a, b], kind='stable')
+            spread = by_distance[np.linspace(0, len(a) - 1, max_pairs).round().astype(int)]
+            a, b = a[np.sort(spread)], b[np.sort(spread)]
         index = list(zip(valid[a], valid[b], strict=True))
+    index = index[:max_pairs]
     return [(int(i), int(j), np.linalg.inv(poses[i]) @ poses[j]) for i, j in index]
 
 
@@ -143,7 +162,7 @@ def ground_truth_pairs(
                 f'{config.input}: no ground truth; pass --pairs FILE, --gt-topic TOPIC or '
                 '--poses FILE'
             )
-        pairs = pairs_from_poses(poses, config.pair_mode)
+        pairs = pairs_from_poses(poses, config.pair_mode, config.max_pairs)
     pairs = pairs[: config.max_pairs]
     if not pairs:
         raise ReplayError(f'{config.input}: no pairs with ground truth ({config.pair_mode})')

@@ -54,9 +54,21 @@ def test_pair_modes_follow_the_poses():
     within = pairs_from_poses(poses, 'within:2.5')
     assert [(i, j) for i, j, _ in within] == [(0, 1), (1, 3), (3, 4)]
     np.testing.assert_allclose(within[1][2][0, 3], 2.0)  # T_1_3 maps scan 3 into scan 1
-    for bad in ('every:0', 'within:-1', 'nearest', 'consecutive:2'):
+    far = pairs_from_poses(poses, 'distance:5:9.5')
+    assert [(i, j) for i, j, _ in far] == [(1, 5), (3, 5), (4, 5)]
+    for bad in ('every:0', 'every:1.5', 'within:-1', 'nearest', 'consecutive:2', 'distance:5',
+                'distance:9:5', 'distance:a:b'):  # fmt: skip
         with pytest.raises(ValueError, match='pair_mode'):
             parse_pair_mode(bad)
+
+
+def test_distance_cap_spreads_over_the_range():
+    poses = np.tile(np.eye(4), (40, 1, 1))
+    poses[:, 0, 3] = np.arange(40.0)  # pair (i, j) is j - i metres apart
+    pairs = pairs_from_poses(poses, 'distance:5:30', max_pairs=12)
+    gaps = sorted(j - i for i, j, _ in pairs)
+    assert len(pairs) == 12 and gaps[0] == 5 and gaps[-1] == 30
+    assert len(set(gaps)) >= 10  # thinned over the range, not the first 12 pairs found
 
 
 def test_results_folder_has_the_documented_files_and_shape(sim_run):

@@ -9,7 +9,7 @@ import open3d as o3d
 import pytest
 from conftest import shared_data
 
-from skd_ros.datasets import open_dataset
+from skd_ros.datasets import open_dataset, read_pairs
 from skd_ros.sim import (
     Label,
     PairSampler,
@@ -253,6 +253,37 @@ def test_cli_writes_kitti_and_refuses_non_empty_output(tmp_path, capsys):
     with pytest.raises(SystemExit):
         simulate.main(['--out', str(tmp_path / 'y'), '--sensor', 'lidar9000'])
     assert 'invalid choice' in capsys.readouterr().err
+
+
+def test_cli_pair_set_reads_back_with_its_exact_transforms(tmp_path, capsys):
+    out = tmp_path / 'wide'
+    args = ['--out', str(out), '--pairs', '2', '--pair-distance', '6:9', '--seed', '3',
+            '--azimuth-steps', '256', '--no-noise']  # fmt: skip
+    assert simulate.main(args) == 0
+    pairs = read_pairs(out / 'pairs.txt')
+    assert [(p.i, p.j) for p in pairs] == [(0, 1), (2, 3)]
+    sampler = PairSampler(
+        SamplerConfig(
+            seed=3,
+            positive_min_m=6.0,
+            positive_max_m=9.0,
+            negative_min_m=None,
+            num_pairs=2,
+            noise=False,
+            azimuth_steps=256,
+        )  # fmt: skip
+    )
+    with open_dataset(out) as dataset:
+        scans = [np.asarray(scan.points)[:, :3] for scan in dataset]
+    assert len(scans) == 4
+    for pair, written in zip(sampler, pairs, strict=True):
+        assert 6.0 <= np.linalg.norm(written.T_i_j[:3, 3]) <= 9.0
+        np.testing.assert_array_equal(written.T_i_j, pair.T_target_source)
+        np.testing.assert_array_equal(scans[written.i], pair.target)
+        np.testing.assert_array_equal(scans[written.j], pair.source)
+    assert simulate.main(args) == 2  # refuses to overwrite
+    assert simulate.main([*args, '--overwrite', '--pair-distance', '9:6']) == 2
+    assert 'positive_max_m' in capsys.readouterr().err
 
 
 def test_cli_bag_and_non_bag_folder_protection(tmp_path, capsys):

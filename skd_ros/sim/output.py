@@ -1,10 +1,15 @@
-"""Writing simulated sequences: the KITTI odometry layout and rosbag2 (mcap or sqlite3).
+"""Writing simulated data: sequences (KITTI odometry layout, rosbag2) and pair sets.
 
 KITTI layout (one folder): `velodyne/NNNNNN.bin` (float32 N x 4: x, y, z, intensity),
 `poses.txt` (one row-major 3x4 T_world_sensor per line, in the SENSOR frame, world = the first
 scan's sensor frame; there is no calib.txt), `times.txt` (seconds), `README.md` saying so, and
 `sim.yaml` with the settings that made it. rosbag2: sensor_msgs/PointCloud2 with x, y, z,
 intensity, ring, time on `topic` and nav_msgs/Odometry ground truth on `odom_topic`.
+
+Pair set (one folder, `write_pair_set`): `NNNNNN.bin` (float32 N x 4, intensity 0) with pair n's
+target as scan 2n and its source as scan 2n + 1, `pairs.txt` (`skd_ros.datasets.write_pairs`:
+`2n 2n+1 T_target_source`, the exact transform), `README.md` and `sim.yaml`: the layout of
+`../shared/data/kitti00_wide`, which `skd_replay DIR --pairs DIR/pairs.txt` evaluates.
 
 Byte-identical output for the same config: every number written depends only on the config.
 """
@@ -16,12 +21,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from skd_ros.datasets import BagWriter
-from skd_ros.sim.config import SequenceConfig
+from skd_ros.datasets import BagWriter, Pair, write_pairs
+from skd_ros.sim.config import SamplerConfig, SequenceConfig
+from skd_ros.sim.pairs import ScanPair
 from skd_ros.sim.sequence import Frame
 
 BAG_START_NS = 1_000_000_000 * 1_000_000_000  # bag stamps: 2001-09-09 plus the scan time
-_KITTI_FILES = ('poses.txt', 'times.txt', 'README.md', 'sim.yaml')
+_KITTI_FILES = ('poses.txt', 'times.txt', 'README.md', 'sim.yaml', 'pairs.txt')
 
 _README = """# Simulated LiDAR sequence (skd_ros.sim)
 
@@ -42,7 +48,7 @@ class OutputExistsError(FileExistsError):
 
 
 def prepare_output(path: Path, fmt: str, overwrite: bool) -> None:
-    """Check that `path` may be written as `fmt` ('kitti', 'mcap', 'sqlite3').
+    """Check that `path` may be written as `fmt` ('kitti', 'pairs', 'mcap', 'sqlite3').
 
     A missing or empty folder is fine. A non-empty one needs `overwrite`; then the old KITTI
     outputs are removed file by file (a rosbag2 folder is replaced by `write_bag`, which deletes
@@ -52,15 +58,15 @@ def prepare_output(path: Path, fmt: str, overwrite: bool) -> None:
     if path.exists() and not path.is_dir():
         raise OutputExistsError(path, 'exists and is not a directory')
     if not path.exists() or not any(path.iterdir()):
-        if fmt != 'kitti' and path.exists():
+        if fmt not in ('kitti', 'pairs') and path.exists():
             path.rmdir()  # the rosbag2 writer creates the bag folder itself
         return
     if not overwrite:
         raise OutputExistsError(path, 'exists and is not empty (pass --overwrite to replace it)')
-    if fmt == 'kitti':
+    if fmt in ('kitti', 'pairs'):
         for name in _KITTI_FILES:
             (path / name).unlink(missing_ok=True)
-        for old in (path / 'velodyne').glob('*.bin'):
+        for old in (*(path / 'velodyne').glob('*.bin'), *path.glob('[0-9]*.bin')):
             old.unlink()
     elif not (path / 'metadata.yaml').is_file():
         raise OutputExistsError(
@@ -114,3 +120,40 @@ def write_bag(
             bag.write_pose(odom_topic, stamp, world_frame, frame_id, frame.pose, kind='odometry')
             if on_frame is not None:
                 on_frame(frame)
+
+
+_PAIRS_README = """# Simulated scan pairs with exact poses (skd_ros.sim.PairSampler)
+
+NNNNNN.bin: float32 N x 4 (x, y, z, intensity = 0) in each scan's sensor frame. Pair n is scan 2n
+(target) and scan 2n + 1 (source); pairs.txt gives `i j` and the row-major 3x4 T_i_j that maps
+scan j into scan i, exact (the scans were ray-cast from these poses). sim.yaml: the sampler
+settings that generated this folder. Evaluate with:
+    skd_replay DIR --pairs DIR/pairs.txt --random-yaw
+"""
+
+
+def write_pair_set(
+    pairs: Iterable[ScanPair],
+    path: Path,
+    config: SamplerConfig,
+    on_pair: Callable[[ScanPair], None] | None = None,
+) -> None:
+    """Write `pairs` as a pair-set folder at `path` (module docstring; `prepare_output` first)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / 'README.md').write_text(_PAIRS_README)
+    (path / 'sim.yaml').write_text(yaml.safe_dump(asdict(config), sort_keys=True))
+    written = []
+    for n, pair in enumerate(pairs):
+        for index, xyz in ((2 * n, pair.target), (2 * n + 1, pair.source)):
+            cloud = np.zeros((len(xyz), 4), dtype='<f4')
+            cloud[:, :3] = xyz
+            cloud.tofile(path / f'{index:06d}.bin')
+        written.append(Pair(2 * n, 2 * n + 1, pair.T_target_source))
+        if on_pair is not None:
+            on_pair(pair)
+    comment = (
+        f'skd_simulate pair set: {config.sensor} on a {config.rig} in {config.world}, '
+        f'{config.positive_min_m:g}-{config.positive_max_m:g} m apart, seed {config.seed}'
+    )
+    write_pairs(path / 'pairs.txt', written, comment=comment)

@@ -1,7 +1,7 @@
 """skd_replay: evaluate detectors x K on any recorded input with ground truth, offline.
 
     skd_replay INPUT [--topic T] [--pairs FILE | --gt-topic T | --poses FILE]
-        [--pair-mode consecutive|within:METRES|every:N] [--random-yaw]
+        [--pair-mode consecutive|within:M|every:N|distance:MIN:MAX] [--max-pairs N] [--random-yaw]
         [--detectors skd_fast,skd,featnet,random] [--num-keypoints 128,256,512,1024]
         [--device cpu|cuda]
         [--workers N] [--out DIR] [--write-bag OUT.mcap] [--resume RUN_DIR] [--strict]
@@ -71,7 +71,11 @@ def parser() -> argparse.ArgumentParser:
     truth.add_argument('--pairs', help='pairs file: i j + row-major 3x4 T_i_j per line')
     truth.add_argument('--gt-topic', help='pose topic of the bag (Odometry, PoseStamped, ...)')
     truth.add_argument('--poses', help='KITTI-format poses file, sensor frame, one per scan')
-    p.add_argument('--pair-mode', default='consecutive', help='consecutive, within:M, every:N')
+    p.add_argument(
+        '--pair-mode',
+        default='consecutive',
+        help='consecutive, within:M, every:N, distance:MIN:MAX (metres)',
+    )
     p.add_argument('--random-yaw', action='store_true', help='rotate each source by a random yaw')
     p.add_argument(
         '--detectors', default='skd_fast,skd,featnet,random', help='comma list of detectors'
@@ -82,7 +86,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--num-keypoints', default='128,256,512,1024', help='comma list of K')
     p.add_argument('--workers', type=int, default=1, help='threads over pairs')
     p.add_argument('--seed', type=int, default=0, help='pipeline, RANSAC and yaw seed')
-    p.add_argument('--max-pairs', type=int, default=None)
+    p.add_argument(
+        '--max-pairs',
+        type=int,
+        default=None,
+        help='at most N pairs (distance mode: spread over the distances)',
+    )
     p.add_argument('--voxel-size', type=float, default=PipelineConfig.voxel_size)
     add_pipeline_arguments(p)
     p.add_argument('--out', default='results', help='parent folder of the run folders')

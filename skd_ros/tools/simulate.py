@@ -1,6 +1,11 @@
-"""skd_simulate: write a simulated LiDAR drive as a KITTI folder or a rosbag2 (mcap, sqlite3).
+"""skd_simulate: write a simulated LiDAR drive (KITTI folder, rosbag2) or a set of scan pairs.
 
 skd_simulate --out DIR --scans 100 --seed 0 --sensor hdl64 --world urban --rig car --format kitti
+skd_simulate --out DIR --pairs 20 --pair-distance 5:30 --seed 0 --sensor vlp16 --world indoor
+
+With --pairs, DIR gets N pairs of scans MIN..MAX metres apart with their exact transforms (half
+of them facing opposite ways, as on a revisit), in the layout `skd_replay DIR --pairs
+DIR/pairs.txt` reads (`skd_ros.sim.output.write_pair_set`); the worlds come from the seed.
 """
 
 import argparse
@@ -13,10 +18,12 @@ from skd_ros.sim.config import (
     RIG_NAMES,
     SENSOR_NAMES,
     WORLD_NAMES,
+    SamplerConfig,
     SequenceConfig,
     SimConfigError,
 )
-from skd_ros.sim.output import prepare_output, write_bag, write_kitti
+from skd_ros.sim.output import prepare_output, write_bag, write_kitti, write_pair_set
+from skd_ros.sim.pairs import PairSampler
 from skd_ros.sim.sequence import Sequence
 
 FORMATS = ('kitti', 'mcap', 'sqlite3')
@@ -34,6 +41,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         '--rig', default='car', choices=RIG_NAMES, help='what carries the sensor, how it moves'
     )
     p.add_argument('--format', default='kitti', choices=FORMATS)
+    p.add_argument('--pairs', type=int, help='write N scan pairs instead of a sequence')
+    p.add_argument(
+        '--pair-distance', default='5:30', help='pairs: MIN:MAX metres apart (default 5:30)'
+    )
     p.add_argument('--overwrite', action='store_true', help='replace an existing output')
     p.add_argument('--no-noise', action='store_true', help='exact geometry: no noise, dropouts')
     p.add_argument('--motion-distortion', action='store_true', help='cast columns while moving')
@@ -48,6 +59,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; return the exit code (errors are printed, not raised)."""
     args = parse_args(argv)
+    if args.pairs is not None:
+        return _write_pairs(args)
     try:
         config = SequenceConfig(
             seed=args.seed, n_scans=args.scans, sensor=args.sensor, world=args.world,
@@ -68,6 +81,29 @@ def main(argv: list[str] | None = None) -> int:
                 frame_id=args.frame_id, world_frame=args.world_frame, overwrite=args.overwrite,
                 on_frame=lambda _: bar.update(),
             )  # fmt: skip
+    return 0
+
+
+def _write_pairs(args: argparse.Namespace) -> int:
+    """Write `args.pairs` exact-pose pairs from `PairSampler` (the --pairs mode); exit code."""
+    try:
+        low, high = (float(v) for v in args.pair_distance.split(':'))
+    except ValueError:
+        print(f'skd_simulate: error: --pair-distance {args.pair_distance!r}: expected MIN:MAX '
+              'metres', file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        config = SamplerConfig(
+            seed=args.seed, sensor=args.sensor, world=args.world, rig=args.rig,
+            positive_min_m=low, positive_max_m=high, negative_min_m=None, num_pairs=args.pairs,
+            noise=not args.no_noise, azimuth_steps=args.azimuth_steps,
+        )  # fmt: skip
+        prepare_output(args.out, 'pairs', args.overwrite)
+    except (SimConfigError, FileExistsError) as error:
+        print(f'skd_simulate: error: {error}', file=sys.stderr)
+        return 2
+    with tqdm(total=args.pairs, unit='pair', desc=f'pairs {args.out}') as bar:
+        write_pair_set(PairSampler(config), args.out, config, on_pair=lambda _: bar.update())
     return 0
 
 
