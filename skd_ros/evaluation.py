@@ -433,6 +433,12 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         help='points scored per scan by the featnet/saliency/skd detectors',
     )
     parser.add_argument(
+        '--nms-cell',
+        type=float,
+        default=PipelineConfig.nms_cell,
+        help='skd_fast: at most one keypoint per grid cell of this size, metres (0: off)',
+    )
+    parser.add_argument(
         '--precision',
         default=PipelineConfig.precision,
         choices=PRECISIONS,
@@ -448,6 +454,7 @@ def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
         skd_weights=args.skd_weights,
         skd_fast_weights=args.skd_fast_weights,
         num_candidates=args.num_candidates,
+        nms_cell=args.nms_cell,
         precision=args.precision,
         **fields,
     )

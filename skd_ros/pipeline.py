@@ -38,6 +38,7 @@ class PipelineConfig:
     num_keypoints: int = 512
     score_threshold: float = 0.0  # absolute floor on the detector score
     nms_radius: float = 0.5  # m; 0 disables NMS (detectors that use it)
+    nms_cell: float = 0.5  # m; skd_fast keeps the best point per grid cell of this size; 0: off
     voxel_size: float = 0.2  # m; 0 disables the voxel grid
     min_range: float = 0.0  # m
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
@@ -61,7 +62,14 @@ class PipelineConfig:
                 _fail(name, value, 'an integer >= 1')
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             _fail('seed', self.seed, 'an integer >= 0')
-        for name in ('score_threshold', 'nms_radius', 'voxel_size', 'min_range', 'max_range'):
+        for name in (
+            'score_threshold',
+            'nms_radius',
+            'nms_cell',
+            'voxel_size',
+            'min_range',
+            'max_range',
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 _fail(name, value, 'a number')

@@ -7,6 +7,7 @@ import torch
 from skd_ros.nn.ops import (
     ball_query,
     farthest_point_sampling,
+    grid_nms,
     group,
     knn,
     radius_nms,
@@ -82,6 +83,15 @@ def test_radius_nms_keeps_local_maxima_sorted_by_score():
     score = torch.tensor([1.0, 2.0, 1.5, 0.5, 0.5])
     keep = radius_nms(xyz, score, radius=0.5, max_neighbors=50)
     assert keep.tolist() == [1, 3]  # 3 and 4 tie: the lower index wins
+
+
+def test_grid_nms_keeps_the_best_point_of_each_cell_sorted_by_score():
+    xyz = torch.tensor([[0.1, 0, 0], [0.9, 0.5, 0], [1.2, 0, 0], [1.8, 0, 0], [-0.5, 0, 0]])
+    score = torch.tensor([1.0, 2.0, 0.5, 0.5, 3.0])
+    keep = grid_nms(xyz, score, cell=1.0)
+    assert keep.tolist() == [4, 1, 2]  # cells [-1, 0), [0, 1), [1, 2): 2 and 3 tie, 2 wins
+    assert grid_nms(xyz, score, cell=10.0).tolist() == [4, 1]  # cells [-10, 0), [0, 10)
+    assert grid_nms(xyz[:0], score[:0], cell=1.0).numel() == 0
 
 
 def test_voxel_downsample_averages_and_returns_representatives():

@@ -105,6 +105,16 @@ def test_shipped_student_selects_k_keypoints_with_descriptors():
     assert SkdFastNet.load().metadata['skd_sha256'] == file_sha256(DEFAULT_SKD_WEIGHTS)
 
 
+def test_nms_cell_spreads_the_keypoints_one_per_cell():
+    cloud = _scene(n=6000, seed=2).numpy()
+    spread = Pipeline(PipelineConfig(detector='skd_fast', voxel_size=0.0, nms_cell=1.0))
+    piled = Pipeline(PipelineConfig(detector='skd_fast', voxel_size=0.0, nms_cell=0.0))
+    cells = np.floor(spread.run(cloud, num_keypoints=64).xyz / 1.0)
+    assert len(np.unique(cells, axis=0)) == 64  # one keypoint per 1 m cell
+    piled_cells = np.floor(piled.run(cloud, num_keypoints=64).xyz / 1.0)
+    assert len(np.unique(piled_cells, axis=0)) < 64  # without it they share cells
+
+
 def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     """``skd_train fast`` end to end on a tiny cache: logs, checkpoint, weights, resume."""
     from conftest import shared_data

@@ -2,9 +2,12 @@
 
 It scores every point of the preprocessed cloud (``max_points`` bounds the work; there is no
 random candidate subset, ``num_candidates`` does not apply), from their local shape alone, and
-keeps the top K with a likelihood >= ``score_threshold``; the 3DFeat-Net then runs at those K
+keeps the top K with a likelihood >= ``score_threshold`` among the best point of each
+``nms_cell`` grid cell (``skd_ros.nn.ops.grid_nms``); the 3DFeat-Net then runs at those K
 only (orientation and descriptor, in the pipeline's describe stage). Scoring every point is
 what makes it repeatable: a random subset misses a salient structure in one scan of a pair. The
+grid keeps the K from piling up where the student scores high (near the sensor, on dense
+structure), which a scan taken far away shares least. The
 MLP's matrix products run in the pipeline's ``precision`` (bf16 where the hardware has it; the
 features stay fp32).
 """
@@ -18,6 +21,7 @@ import torch
 
 from skd_ros.detectors.base import Detector, Selection, empty_selection
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
+from skd_ros.nn.ops import grid_nms
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
 
 if TYPE_CHECKING:
@@ -26,7 +30,7 @@ if TYPE_CHECKING:
 
 
 class SkdFastDetector(Detector):
-    """Student likelihood at every point, threshold, top K; the 3DFeat-Net at those K only."""
+    """Student likelihood at every point, grid NMS, threshold, top K; 3DFeat-Net at those K."""
 
     name = 'skd_fast'
 
@@ -39,13 +43,16 @@ class SkdFastDetector(Detector):
             self.net = SkdFastNet.load(weights, featnet, device=config.device)
 
     def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:
-        """Top ``k`` points by the student's likelihood (>= ``score_threshold``)."""
+        """Top ``k`` grid-cell maxima of the student's likelihood (>= ``score_threshold``)."""
         n = cloud.shape[0]
         if n == 0 or k <= 0:
             return empty_selection(cloud.device)
         lower = self.dtype != torch.float32  # the pipeline's precision: bf16 where native
         with torch.no_grad(), torch.autocast(cloud.device.type, self.dtype, enabled=lower):
             prob = torch.sigmoid(self.net.score(cloud).float())
-        keep = torch.argsort(prob, descending=True, stable=True)
+        if self.config.nms_cell > 0:
+            keep = grid_nms(cloud, prob, self.config.nms_cell)
+        else:
+            keep = torch.argsort(prob, descending=True, stable=True)
         keep = keep[prob[keep] >= self.config.score_threshold][:k]
         return Selection(keep, prob[keep])

@@ -228,6 +228,28 @@ def radius_nms(
     return keep[torch.argsort(s[keep], descending=True, stable=True)]
 
 
+def grid_nms(xyz: torch.Tensor, score: torch.Tensor, cell: float) -> torch.Tensor:
+    """Keep the best-scoring point of each ``cell``-sized cube of a grid (ties: lower index).
+
+    A radius-free NMS in O(N log N): keypoints end at least a cell apart on average, so K of them
+    spread over the scan instead of piling up where scores are high. Returns the kept indices
+    sorted by score, descending.
+    """
+    if xyz.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64, device=xyz.device)
+    key = torch.floor(xyz.detach() / cell).long()
+    key = key - key.min(dim=0).values
+    size = key.max(dim=0).values + 1
+    flat = (key[:, 0] * size[1] + key[:, 1]) * size[2] + key[:, 2]
+    order = torch.argsort(score.detach(), descending=True, stable=True)
+    order = order[torch.argsort(flat[order], stable=True)]  # by cell, best first within each
+    cells = flat[order]
+    first = torch.ones_like(cells, dtype=torch.bool)
+    first[1:] = cells[1:] != cells[:-1]
+    best = order[first]
+    return best[torch.argsort(score[best], descending=True, stable=True)]
+
+
 def voxel_downsample(points, voxel: float):
     """Grid-average ``points`` (N,3), numpy or tensor, on a ``voxel`` grid.
 

@@ -93,6 +93,10 @@ PIPELINE_PARAMETERS: dict[str, tuple[str, dict[str, Any]]] = {
         'non-maximum suppression radius in metres (0: off)',
         {'floating_point_range': _float_range(0.0, 100.0)},
     ),
+    'nms_cell': (
+        'skd_fast: keep the best point per grid cell of this size in metres (0: off)',
+        {'floating_point_range': _float_range(0.0, 100.0)},
+    ),
     'voxel_size': (
         'voxel grid size in metres applied before detection (0: off)',
         {'floating_point_range': _float_range(0.0, 100.0)},
