@@ -13,8 +13,9 @@ skd_registration:
     solver: ransac              # ransac | kiss_matcher (KISS-Matcher's pruning + GNC-TLS solver)
     mutual: false               # mutual nearest-neighbour descriptor matches only
     # failure policy
-    min_inliers: 10             # fewer inliers: failed registration
+    min_inliers: 10             # fewer distinct inliers: failed registration
     min_inlier_ratio: 0.02      # lower inlier ratio: failed registration
+    min_keypoint_overlap: 0.15  # fewer keypoints within 0.5 m of reference keypoints: failed
     on_failure: constant_velocity  # hold | constant_velocity (pose predicted for a failed scan)
     max_failures: 3             # re-anchor the reference after this many failures in a row
     # reference scan

@@ -34,6 +34,7 @@ from skd_ros.datasets import read_pairs
 from skd_ros.datasets.kitti import read_bin
 from skd_ros.metrics import (
     MATCHING_THRESHOLDS_M,
+    accepted_table,
     matching_curve,
     matching_errors,
     matching_score,
@@ -43,7 +44,14 @@ from skd_ros.metrics import (
 from skd_ros.nn.featnet import PRECISIONS
 from skd_ros.nn.saliency import memoised
 from skd_ros.pipeline import ConfigError, Keypoints, Pipeline, PipelineConfig
-from skd_ros.registration import RansacConfig, pose_errors, refine_icp, register
+from skd_ros.registration import (
+    AcceptanceConfig,
+    RansacConfig,
+    accept,
+    pose_errors,
+    refine_icp,
+    register,
+)
 
 FPFH_SUFFIX = '+fpfh'
 MIN_POINTS = 3  # a pair whose preprocessed scan has fewer is skipped and counted
@@ -65,6 +73,7 @@ class EvaluationConfig:
     max_pairs: int | None = None
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
+    acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)  # the product's rule
     fpfh_radius: float = 2.0
     fpfh_max_nn: int = 100
     normal_radius: float = 1.0
@@ -86,6 +95,7 @@ class EvaluationConfig:
         if self.max_pairs is not None and self.max_pairs < 1:
             raise ConfigError(f'EvaluationConfig.max_pairs={self.max_pairs}: must be >= 1')
         self.ransac.validate()
+        self.acceptance.validate()
         return self
 
 
@@ -327,6 +337,7 @@ class _Worker:
         )
         reg = register(source.xyz, source.descriptor, target.xyz, target.descriptor, config.ransac)
         pose = pose_errors(reg.transform, transform)
+        accepted, _ = accept(reg, source.xyz, target.xyz, config.acceptance)
         row = {
             'keypoints': [len(target), len(source)],
             'matching_score_1m': matching_score(errors),
@@ -337,6 +348,7 @@ class _Worker:
             'rre_euler_deg': float(pose.rre_euler_deg),
             'iterations': int(reg.iterations),
             'inlier_ratio': float(reg.inlier_ratio),
+            'accepted': accepted,
             'time_ms': {
                 'preprocess': source.timings_ms['preprocess'],
                 'detect': source.timings_ms['detect'],
@@ -372,6 +384,9 @@ def _summarize_method(rows: Sequence[dict], icp: bool) -> dict:
             column['iterations'],
             column['inlier_ratio'],
             rre_euler_deg=column['rre_euler_deg'],
+        ),
+        'accepted': accepted_table(
+            column['rte_m'], column['rre_deg'], [r.get('accepted', True) for r in rows]
         ),
         'time_ms': {s: _mean0([r['time_ms'][s] for r in rows]) for s in stages},
         'preprocess_ms': _mean0([r['time_ms']['preprocess'] for r in rows]),

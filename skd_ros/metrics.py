@@ -13,6 +13,9 @@ as in 3DFeat-Net's ``fig4_step1.m`` and USIP's ``eval_rep.m``.
   keypoint of the other cloud is ``< 0.5`` m (no overlap mask); the mean over pairs.
 - Change of a pooled score between two methods on the same pairs (``pooled_change``): the
   relative change and a paired bootstrap interval over the pairs.
+- Accepted poses (``accepted_table``): of the poses the product's acceptance rule keeps
+  (``skd_ros.registration.accept``), how many are right, wrong, and flipped (geodesic RRE over
+  90 deg): what a user of ``skd_registration`` would be handed.
 - Registration table: success is ``RTE <= 2 m`` and geodesic ``RRE <= 5 deg``; RTE/RRE mean and
   std (``ddof=1`` as MATLAB's ``std``) over successes; iterations and inlier ratio averaged over
   successes (as USIP's ``evaluate_kitti.m``); ``None`` where there is nothing to average.
@@ -29,6 +32,7 @@ REPEATABILITY_RADIUS_M = 0.5
 MATCHING_THRESHOLDS_M = np.round(np.arange(1, 101) * 0.1, 1)
 SUCCESS_RTE_M = 2.0
 SUCCESS_RRE_DEG = 5.0
+FLIP_RRE_DEG = 90.0
 BOOTSTRAP_DRAWS = 2000
 
 
@@ -159,6 +163,22 @@ def registration_table(
     if rre_euler_deg is not None:
         table['rre_euler_deg'] = _mean_std(np.asarray(rre_euler_deg, dtype=np.float64)[success])
     return table
+
+
+def accepted_table(
+    rte_m: np.ndarray, rre_deg: np.ndarray, accepted: np.ndarray | list[bool]
+) -> dict[str, int]:
+    """Count the accepted poses that are right (the protocol's bounds), wrong, and flipped."""
+    accepted = np.asarray(accepted, dtype=bool)
+    success = registration_success(rte_m, rre_deg)
+    flipped = np.asarray(rre_deg, dtype=np.float64) > FLIP_RRE_DEG
+    return {
+        'pairs': int(accepted.size),
+        'accepted': int(accepted.sum()),
+        'right': int((accepted & success).sum()),
+        'wrong': int((accepted & ~success).sum()),
+        'flipped': int((accepted & flipped).sum()),
+    }
 
 
 def _mean(values: np.ndarray) -> float | None:

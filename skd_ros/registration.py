@@ -5,6 +5,13 @@ Two solvers turn descriptor matches into a transform (``register(..., solver=...
 GNC-TLS solver (``kiss_matcher.KISSMatcher.prune_and_solve``, PyPI ``kiss-matcher``) on the same
 matches, with KISS-Matcher's default 0.3 m noise scale (not tuned here).
 
+Acceptance (``AcceptanceConfig``, ``accept``): whether a solved pose counts as found, the rule
+``skd_registration`` and the product row of ``skd_replay`` apply (the protocol's table counts
+every pose and judges it against the ground truth only). A pose needs enough distinct inliers, a
+high enough inlier ratio and a keypoint overlap: the share of the source keypoints that land
+within 0.5 m of a target keypoint under it, which no descriptor enters. On wide baselines a
+wrong pose gathers 10-30 inliers from repeated structure, yet moves few keypoints onto keypoints.
+
 Convention: a transform ``T`` (4x4) maps points of the *source* cloud into the *target* frame,
 ``x_target = R x_source + t``, as in ``pairs_refined.txt`` where ``T_i_j`` maps scan j into scan i.
 
@@ -27,6 +34,7 @@ import open3d as o3d
 
 SAMPLE_SIZE = 3
 SOLVERS = ('ransac', 'kiss_matcher')
+KEYPOINT_OVERLAP_RADIUS_M = 0.5
 KISS_MATCHER_VOXEL_M = 0.3  # KISSMatcherConfig's default: its noise bounds scale with it
 
 
@@ -54,6 +62,24 @@ class RansacConfig:
             )
         if self.batch_size < 1:
             raise ValueError(f'RansacConfig.batch_size={self.batch_size}: must be >= 1')
+
+
+@dataclass(frozen=True)
+class AcceptanceConfig:
+    """When a solved pose counts as found (module docstring); the product's defaults."""
+
+    min_inliers: int = 10  # distinct source points among the inliers
+    min_inlier_ratio: float = 0.02
+    min_keypoint_overlap: float = 0.15  # share of source keypoints within 0.5 m of a target one
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first field out of range."""
+        if not self.min_inliers >= SAMPLE_SIZE:
+            raise ValueError(f'min_inliers={self.min_inliers}: must be >= {SAMPLE_SIZE} (a rigid '
+                             'transform needs 3)')  # fmt: skip
+        for name in ('min_inlier_ratio', 'min_keypoint_overlap'):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f'{name}={getattr(self, name)}: must be in [0, 1]')
 
 
 @dataclass
@@ -348,6 +374,42 @@ def register(
     result.distinct_inliers = int(np.unique(matches[result.inliers, 1]).size)
     result.time_ms = _ms_since(start)
     return result
+
+
+def keypoint_overlap(
+    source_xyz: np.ndarray,
+    target_xyz: np.ndarray,
+    transform: np.ndarray,
+    radius: float = KEYPOINT_OVERLAP_RADIUS_M,
+) -> float:
+    """Share of the source keypoints within ``radius`` of a target keypoint under ``transform``."""
+    if len(source_xyz) == 0:
+        return 0.0
+    distance, _ = nearest_neighbors(transform_points(source_xyz, transform), target_xyz)
+    return float(np.mean(distance < radius))
+
+
+def accept(
+    result: RegistrationResult,
+    source_xyz: np.ndarray,
+    target_xyz: np.ndarray,
+    config: AcceptanceConfig | None = None,
+) -> tuple[bool, str]:
+    """Judge a ``register`` result by ``config`` (module docstring): (accepted, the reason)."""
+    config = config or AcceptanceConfig()
+    distinct = result.distinct_inliers or 0
+    if not result.success or distinct < config.min_inliers:
+        return False, f'{distinct} distinct inliers < min_inliers {config.min_inliers}'
+    if result.inlier_ratio < config.min_inlier_ratio:
+        return False, (
+            f'inlier ratio {result.inlier_ratio:.3f} < min_inlier_ratio {config.min_inlier_ratio}'
+        )
+    overlap = keypoint_overlap(source_xyz, target_xyz, result.transform)
+    if overlap < config.min_keypoint_overlap:
+        return False, (
+            f'keypoint overlap {overlap:.3f} < min_keypoint_overlap {config.min_keypoint_overlap}'
+        )
+    return True, 'registered'
 
 
 def refine_icp(

@@ -41,7 +41,7 @@ from skd_ros.evaluation import EvalPair, EvaluationConfig, yawed_pair
 from skd_ros.kiss import KISS_MATCHER
 from skd_ros.nodes.messages import descriptor_fields
 from skd_ros.pipeline import ConfigError, Pipeline, PipelineConfig
-from skd_ros.registration import RansacConfig
+from skd_ros.registration import AcceptanceConfig, RansacConfig
 
 ROWS_FILE = 'rows.jsonl'
 CONFIG_FILE = 'config.yaml'
@@ -286,6 +286,7 @@ def load_config(run: Path) -> ReplayConfig:
         evaluation = dict(values.pop('evaluation'))
         evaluation['pipeline'] = PipelineConfig(**evaluation['pipeline'])
         evaluation['ransac'] = RansacConfig(**evaluation['ransac'])
+        evaluation['acceptance'] = AcceptanceConfig(**evaluation['acceptance'])
         for name in ('methods', 'num_keypoints'):
             evaluation[name] = tuple(evaluation[name])
         values['references'] = tuple(values.get('references', ()))

@@ -62,6 +62,21 @@ def registration_rows(results: dict) -> list[str]:
     return rows
 
 
+def accepted_rows(results: dict) -> list[str]:
+    """Markdown rows of the accepted-pose counts (runs written before they existed: none)."""
+    rows = []
+    for method, per_k in results['detectors'].items():
+        for k, entry in per_k.items():
+            if 'accepted' not in entry:
+                continue
+            a = entry['accepted']
+            rows.append(
+                f'| {_label(method)} | {k} | {a["accepted"]}/{a["pairs"]} | {a["right"]} | '
+                f'{a["wrong"]} | {a["flipped"]} |'
+            )
+    return rows
+
+
 def summary_markdown(results: dict, title: str = 'skd_replay results') -> str:
     """Render summary.md: registration (paper columns, paper rows), matching, timing."""
     header = (
@@ -88,6 +103,16 @@ def summary_markdown(results: dict, title: str = 'skd_replay results') -> str:
         header,
         *registration_rows(results),
         *paper,
+        '',
+        "## The product's registration (what skd_registration would hand on)",
+        '',
+        'The same poses, kept only where the acceptance rule of `skd_registration` accepts them '
+        '(distinct inliers, inlier ratio, keypoint overlap: `skd_ros.registration.accept`); '
+        'wrong: accepted but outside the success bounds; flipped: accepted with RRE > 90 deg.',
+        '',
+        '| detector + descriptor | K | accepted | right | wrong | flipped |',
+        '|---|---|---|---|---|---|',
+        *accepted_rows(results),
         '',
         '## Matching score and repeatability',
         '',

@@ -5,6 +5,7 @@ import pytest
 
 from skd_ros.metrics import (
     MATCHING_THRESHOLDS_M,
+    accepted_table,
     matching_curve,
     matching_errors,
     matching_score,
@@ -112,3 +113,11 @@ def test_pooled_change_interval_says_whether_the_pairs_agree():
     assert pooled_change((np.zeros(20), counts), before) is None, 'nothing matched before'
     with pytest.raises(ValueError, match='shapes differ'):
         pooled_change(before, (np.full(19, 48.0), counts[:19]))
+
+
+def test_accepted_table_counts_right_wrong_and_flipped_among_the_accepted():
+    rte = np.array([0.1, 0.2, 5.0, 0.3, 9.0])
+    rre = np.array([0.5, 1.0, 170.0, 0.4, 120.0])
+    accepted = [True, True, True, False, False]  # a right one refused, a flip refused
+    table = accepted_table(rte, rre, accepted)
+    assert table == {'pairs': 5, 'accepted': 3, 'right': 2, 'wrong': 1, 'flipped': 1}

@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from skd_ros.registration import (
+    AcceptanceConfig,
     RansacConfig,
+    accept,
     kabsch,
+    keypoint_overlap,
     match_descriptors,
     nearest_neighbors,
     pose_errors,
@@ -161,3 +164,20 @@ def test_refine_icp_fixes_a_small_offset():
     for method in ('point_to_point', 'point_to_plane'):
         result = refine_icp(source, target, np.eye(4), max_distance=1.0, method=method)
         assert pose_errors(result.transform, offset).rte_m < 0.02, method
+
+
+def test_keypoint_overlap_and_the_acceptance_rule():
+    rng = np.random.default_rng(4)
+    target = rng.uniform(-20, 20, (200, 3))
+    shift = to_matrix(np.eye(3), np.array([3.0, 0.0, 0.0]))
+    source = transform_points(target, np.linalg.inv(shift))  # the target, seen 3 m away
+    source[100:] += 50.0  # half of the source keypoints have no counterpart
+    assert keypoint_overlap(source, target, shift) == pytest.approx(0.5)
+    assert keypoint_overlap(source, target, np.eye(4)) < 0.05
+    descriptors = rng.normal(size=(200, 8))
+    result = register(source, descriptors, target, descriptors)
+    assert accept(result, source, target) == (True, 'registered')
+    ok, reason = accept(result, source, target, AcceptanceConfig(min_keypoint_overlap=0.6))
+    assert not ok and reason == 'keypoint overlap 0.500 < min_keypoint_overlap 0.6'
+    with pytest.raises(ValueError, match='min_keypoint_overlap'):
+        AcceptanceConfig(min_keypoint_overlap=2.0).validate()

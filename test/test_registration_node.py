@@ -72,6 +72,22 @@ def test_inliers_on_one_source_point_count_once():
     assert not step.ok and '8 distinct inliers < min_inliers 12' in step.status
 
 
+def test_a_pose_that_moves_few_keypoints_onto_keypoints_is_refused():
+    """30 inliers, yet only 10 % of the scan's keypoints land on reference keypoints."""
+    reference = observe(np.eye(4))
+    xyz, descriptor = observe(POSES[1])
+    unseen = np.random.default_rng(3).uniform(-30, 30, (270, 3)).astype(np.float32) + 80.0
+    scan = np.r_[xyz[:30], unseen], np.r_[descriptor[:30], garbage()[1][:270]]
+    strict = OdometryChain(OdometryConfig())
+    strict.step(*reference)
+    step = strict.step(*scan)
+    assert step.result.distinct_inliers >= 30
+    assert not step.ok and 'keypoint overlap 0.100 < min_keypoint_overlap 0.15' in step.status
+    loose = OdometryChain(OdometryConfig(min_keypoint_overlap=0.05))
+    loose.step(*reference)
+    assert loose.step(*scan).ok
+
+
 @pytest.mark.parametrize('policy', ['hold', 'constant_velocity'])
 def test_failed_scan_gets_a_prediction_and_never_becomes_the_reference(policy):
     chain = OdometryChain(OdometryConfig(on_failure=policy))
@@ -108,7 +124,13 @@ def test_keyframe_mode_keeps_the_reference_until_it_moved_enough():
 
 @pytest.mark.parametrize(
     ('field', 'value'),
-    [('min_inliers', 2), ('on_failure', 'guess'), ('match_to', 'first'), ('max_failures', 0)],
+    [
+        ('min_inliers', 2),
+        ('on_failure', 'guess'),
+        ('match_to', 'first'),
+        ('max_failures', 0),
+        ('min_keypoint_overlap', 1.5),
+    ],  # fmt: skip
 )
 def test_config_errors_name_the_field(field, value):
     with pytest.raises(OdometryConfigError, match=field):

@@ -86,6 +86,10 @@ def test_results_folder_has_the_documented_files_and_shape(sim_run):
     assert 0 <= reg['success_rate'] <= 1 and set(reg['rte_m']) == {'mean', 'std'}
     assert set(entry['time_ms']) == {'detect', 'describe', 'ransac'}
     assert '| ours: drive | random + FPFH | 64 |' in (run / 'summary.md').read_text()
+    accepted = entry['accepted']
+    assert accepted['accepted'] == accepted['right'] + accepted['wrong'] <= accepted['pairs'] == 3
+    summary = (run / 'summary.md').read_text()
+    assert f'| random + 3DFeatNet | 64 | {accepted["accepted"]}/3 |' in summary
     assert 'num_candidates: 1500' in (run / 'config.yaml').read_text()
 
 

@@ -6,9 +6,12 @@ Each scan is registered (matching, then RANSAC or KISS-Matcher's solver as ``sol
 keyframe once it is ``keyframe_distance`` metres or ``keyframe_angle_deg`` degrees from the last
 one). ``pose = reference.pose @ T_reference_scan``.
 
-Failure policy: a registration with fewer than ``min_inliers`` inliers (distinct source points:
-a garbage cloud whose one point matches a dense cluster of reference keypoints gathers many
-inliers on that point alone) or an inlier ratio below ``min_inlier_ratio`` is a failure. Its
+Failure policy: a registration that :func:`skd_ros.registration.accept` refuses is a failure:
+fewer than ``min_inliers`` inliers (distinct source points: a garbage cloud whose one point
+matches a dense cluster of reference keypoints gathers many inliers on that point alone), an
+inlier ratio below ``min_inlier_ratio``, or fewer than ``min_keypoint_overlap`` of the scan's
+keypoints within 0.5 m of a reference keypoint under the pose (a wrong pose found on repeated
+structure). Its
 scan gets a *predicted* pose (``on_failure='hold'``: the previous pose; ``'constant_velocity'``:
 the previous pose times the last good per-scan motion) and never becomes a reference, so a bad
 registration cannot enter the pose chain; the next scan is matched against the last good
@@ -24,8 +27,10 @@ import numpy as np
 
 from skd_ros.registration import (
     SOLVERS,
+    AcceptanceConfig,
     RansacConfig,
     RegistrationResult,
+    accept,
     refine_icp,
     register,
 )
@@ -40,13 +45,17 @@ class OdometryConfigError(ValueError):
 
 @dataclass(frozen=True)
 class OdometryConfig:
-    """Knobs of the odometry chain; RANSAC defaults are the evaluation protocol's."""
+    """Knobs of the odometry chain: the product's registration defaults.
+
+    ``ransac``: the protocol's numbers; the acceptance fields: ``AcceptanceConfig``'s.
+    """
 
     ransac: RansacConfig = field(default_factory=RansacConfig)
     solver: str = 'ransac'
     mutual: bool = False
-    min_inliers: int = 10
-    min_inlier_ratio: float = 0.02
+    min_inliers: int = AcceptanceConfig.min_inliers
+    min_inlier_ratio: float = AcceptanceConfig.min_inlier_ratio
+    min_keypoint_overlap: float = AcceptanceConfig.min_keypoint_overlap
     on_failure: str = 'constant_velocity'
     max_failures: int = 3
     match_to: str = 'previous'
@@ -56,16 +65,20 @@ class OdometryConfig:
     icp_max_distance: float = 1.0
     icp_voxel_size: float = 0.3
 
+    @property
+    def acceptance(self) -> AcceptanceConfig:
+        """The acceptance rule these fields make."""
+        return AcceptanceConfig(self.min_inliers, self.min_inlier_ratio, self.min_keypoint_overlap)
+
     def validate(self) -> None:
         """Raise OdometryConfigError naming the first bad field."""
         try:
             self.ransac.validate()
+            self.acceptance.validate()
         except ValueError as exc:
-            raise OdometryConfigError(str(exc)) from exc
+            raise OdometryConfigError(f'OdometryConfig: {exc}') from exc
         checks = [
             ('solver', self.solver in SOLVERS, f'must be one of {SOLVERS}'),
-            ('min_inliers', self.min_inliers >= 3, 'must be >= 3 (a rigid transform needs 3)'),
-            ('min_inlier_ratio', 0 <= self.min_inlier_ratio <= 1, 'must be in [0, 1]'),
             ('on_failure', self.on_failure in ON_FAILURE, f'must be one of {ON_FAILURE}'),
             ('max_failures', self.max_failures >= 1, 'must be >= 1'),
             ('match_to', self.match_to in MATCH_TO, f'must be one of {MATCH_TO}'),
@@ -135,7 +148,7 @@ class OdometryChain:
             self.config.mutual,
             self.config.solver,
         )
-        ok, status = self._judge(result)
+        ok, status = accept(result, xyz, reference.xyz, self.config.acceptance)
         if not ok:
             return self._fail(previous, status, result, Frame(xyz, descriptor, cloud, previous))
         transform, fitness = result.transform, None
@@ -150,18 +163,6 @@ class OdometryChain:
         if self.config.match_to == 'previous' or self._far(transform):
             self._reference = Frame(xyz, descriptor, cloud, pose)
         return Step(pose, relative, True, status, result, fitness)
-
-    def _judge(self, result: RegistrationResult) -> tuple[bool, str]:
-        config = self.config
-        distinct = result.distinct_inliers  # set by ``register``, which made every result here
-        if not result.success or distinct < config.min_inliers:
-            return False, f'{distinct} distinct inliers < min_inliers {config.min_inliers}'
-        if result.inlier_ratio < config.min_inlier_ratio:
-            return False, (
-                f'inlier ratio {result.inlier_ratio:.3f} < min_inlier_ratio '
-                f'{config.min_inlier_ratio}'
-            )
-        return True, 'registered'
 
     def _fail(
         self, previous: np.ndarray, status: str, result: RegistrationResult, scan: Frame

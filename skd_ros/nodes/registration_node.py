@@ -64,6 +64,10 @@ ODOMETRY_PARAMETERS = {
     'mutual': 'keep only mutual nearest-neighbour descriptor matches',
     'min_inliers': 'a registration with fewer inliers is a failure',
     'min_inlier_ratio': 'a registration with a lower inlier ratio is a failure',
+    'min_keypoint_overlap': (
+        'a registration moving fewer of the keypoints within 0.5 m of reference keypoints is a '
+        'failure'
+    ),
     'on_failure': "pose of a failed scan: 'hold' (previous pose) or 'constant_velocity'",
     'max_failures': 're-anchor the reference at the current scan after this many failures',
     'match_to': "register each scan to the 'previous' scan or to the current 'keyframe'",
