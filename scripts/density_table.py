@@ -1,0 +1,106 @@
+"""Does the input's density move the keypoints? One markdown table per detector, on stdout.
+
+    .venv/bin/python scripts/density_table.py [--data ../shared/data/real_scans] [--k 512]
+
+Each scan of ``real_scans/manifest.tsv`` (one per sensor kind) is given to the pipeline raw,
+voxelised at 0.3 and 0.5 m (grid averages: ``skd_ros.nn.ops.voxel_downsample``), and randomly
+thinned to 30 % of its points. Per variant: the median range of the keypoints beside the raw
+scan's, and the repeatability of the raw scan's keypoints in the variant's (``metrics.
+repeatability``, 0.5 m, same frame). The reference is the raw scan against itself moved by
+0.1 m (another voxel grid): a detector "keeps its repeatability" when a variant reaches
+>= 80 % of that reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from skd_ros.metrics import repeatability
+from skd_ros.nn.ops import voxel_downsample
+from skd_ros.pipeline import Pipeline, PipelineConfig
+
+DETECTORS = ('skd_fast', 'skd', 'featnet', 'random')
+SHIFT = np.array([0.1, 0.07, 0.0], dtype=np.float32)
+
+
+def variants(points: np.ndarray, seed: int = 0) -> dict[str, np.ndarray]:
+    """The raw scan, its two voxel grids and a 30 % random thinning."""
+    rng = np.random.default_rng(seed)
+    thinned = points[np.sort(rng.choice(len(points), int(0.3 * len(points)), replace=False))]
+    return {
+        'voxel 0.3 m': voxel_downsample(points, 0.3)[0],
+        'voxel 0.5 m': voxel_downsample(points, 0.5)[0],
+        'thinned to 30 %': thinned,
+    }
+
+
+def one_per_sensor(root: Path) -> dict[str, np.ndarray]:
+    """The first scan of each sensor in the manifest: name (sensor) -> xyz (N, 3)."""
+    with (root / 'manifest.tsv').open() as f:
+        rows = list(csv.DictReader(f, delimiter='\t'))
+    scans, seen = {}, set()
+    for row in rows:
+        if row['sensor'] in seen:
+            continue
+        seen.add(row['sensor'])
+        raw = np.fromfile(root / f'{row["name"]}.bin', dtype=np.float32).reshape(-1, 4)
+        scans[f'{row["name"]} ({row["sensor"]})'] = raw[:, :3].copy()
+    return scans
+
+
+def table(detector: str, scans: dict[str, np.ndarray], k: int) -> list[str]:
+    """Markdown rows of one detector: reference, then each variant, means over the scans."""
+    pipeline = Pipeline(PipelineConfig(detector=detector, num_keypoints=k))
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    for points in scans.values():
+        raw = pipeline.run(points).xyz
+        raw_range = float(np.median(np.linalg.norm(raw, axis=1)))
+        moved = pipeline.run(points + SHIFT).xyz - SHIFT
+        rows.setdefault('raw, moved 0.1 m (reference)', []).append(
+            (raw_range, float(np.median(np.linalg.norm(moved, axis=1))),
+             repeatability(raw, moved, np.eye(4)))  # fmt: skip
+        )
+        for name, cloud in variants(points).items():
+            found = pipeline.run(cloud).xyz
+            rows.setdefault(name, []).append(
+                (raw_range, float(np.median(np.linalg.norm(found, axis=1))),
+                 repeatability(raw, found, np.eye(4)))  # fmt: skip
+            )
+    reference = np.mean([r[2] for r in rows['raw, moved 0.1 m (reference)']])
+    lines = [
+        f'**{detector}** (K = {k}, {len(scans)} scans)',
+        '',
+        '| input | median keypoint range, raw -> input (m) | repeatability vs raw | '
+        'of the reference |',
+        '|---|---|---|---|',
+    ]
+    for name, values in rows.items():
+        raw_range, found_range, rep = np.mean(values, axis=0)
+        lines.append(
+            f'| {name} | {raw_range:.1f} -> {found_range:.1f} | {rep:.3f} | '
+            f'{rep / max(reference, 1e-9):.0%} |'
+        )
+    return lines + ['']
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the tables."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--data', type=Path, default=Path('../shared/data/real_scans'))
+    ap.add_argument('--k', type=int, default=512)
+    ap.add_argument('--detectors', default=','.join(DETECTORS))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    scans = one_per_sensor(args.data)
+    for detector in args.detectors.split(','):
+        print('\n'.join(table(detector, scans, args.k)), flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
