@@ -29,7 +29,7 @@ SHIFT = np.array([0.1, 0.07, 0.0], dtype=np.float32)
 
 
 def variants(points: np.ndarray, seed: int = 0) -> dict[str, np.ndarray]:
-    """The raw scan, its two voxel grids and a 30 % random thinning."""
+    """Return the scan voxelised at 0.3 and 0.5 m and thinned at random to 30 %."""
     rng = np.random.default_rng(seed)
     thinned = points[np.sort(rng.choice(len(points), int(0.3 * len(points)), replace=False))]
     return {
@@ -40,7 +40,7 @@ def variants(points: np.ndarray, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def one_per_sensor(root: Path) -> dict[str, np.ndarray]:
-    """The first scan of each sensor in the manifest: name (sensor) -> xyz (N, 3)."""
+    """Read the first scan of each sensor in the manifest: name (sensor) -> xyz (N, 3)."""
     with (root / 'manifest.tsv').open() as f:
         rows = list(csv.DictReader(f, delimiter='\t'))
     scans, seen = {}, set()
@@ -59,17 +59,11 @@ def table(detector: str, scans: dict[str, np.ndarray], k: int) -> list[str]:
     rows: dict[str, list[tuple[float, float, float]]] = {}
     for points in scans.values():
         raw = pipeline.run(points).xyz
-        raw_range = float(np.median(np.linalg.norm(raw, axis=1)))
-        moved = pipeline.run(points + SHIFT).xyz - SHIFT
-        rows.setdefault('raw, moved 0.1 m (reference)', []).append(
-            (raw_range, float(np.median(np.linalg.norm(moved, axis=1))),
-             repeatability(raw, moved, np.eye(4)))  # fmt: skip
-        )
-        for name, cloud in variants(points).items():
-            found = pipeline.run(cloud).xyz
+        inputs = {'raw, moved 0.1 m (reference)': pipeline.run(points + SHIFT).xyz - SHIFT}
+        inputs |= {name: pipeline.run(cloud).xyz for name, cloud in variants(points).items()}
+        for name, found in inputs.items():
             rows.setdefault(name, []).append(
-                (raw_range, float(np.median(np.linalg.norm(found, axis=1))),
-                 repeatability(raw, found, np.eye(4)))  # fmt: skip
+                (_median_range(raw), _median_range(found), repeatability(raw, found, np.eye(4)))
             )
     reference = np.mean([r[2] for r in rows['raw, moved 0.1 m (reference)']])
     lines = [
@@ -86,6 +80,10 @@ def table(detector: str, scans: dict[str, np.ndarray], k: int) -> list[str]:
             f'{rep / max(reference, 1e-9):.0%} |'
         )
     return lines + ['']
+
+
+def _median_range(xyz: np.ndarray) -> float:
+    return float(np.median(np.linalg.norm(xyz, axis=1)))
 
 
 def main(argv: list[str] | None = None) -> int:
