@@ -25,7 +25,8 @@ def _scene(path, seed):
 def bench_results(tmp_path_factory):
     folder = tmp_path_factory.mktemp('bench')
     out = folder / 'bench.json'
-    args = ['--target', _scene(folder / 'a.bin', 0), '--source', _scene(folder / 'b.bin', 1),
+    a, b = _scene(folder / 'a.bin', 0), _scene(folder / 'b.bin', 1)
+    args = ['--target', a, '--source', b, '--wide', f'{b},{_scene(folder / "c.bin", 2)}',
             '--detectors', 'random', '--num-keypoints', '64', '--repeats', '1',
             '--scaling', 'random', '--points', '2000', '--k-sweep', '32',
             '--json', str(out)]  # fmt: skip
@@ -55,8 +56,13 @@ def test_sweeps_and_report(bench_results):
     assert 'points_sweep' not in bench_results['methods']['iss+fpfh']
     report = format_report(bench_results)
     assert '| iss+fpfh |' in report and 'x first' in report and 'vs input points' in report
+    for name in ('random', 'iss+fpfh', 'kiss-matcher'):
+        assert bench_results['methods'][name]['wide_stages']['total']['wall_ms'] > 0
+    assert report.count('| kiss-matcher |') == 2 and 'Wide baseline (' in report
 
 
 def test_missing_scan_is_exit_code_2(capsys):
     assert bench_main(['--target', '/nonexistent.bin']) == 2
     assert 'scan not found' in capsys.readouterr().err
+    assert bench_main(['--wide', 'only_one.bin']) == 2
+    assert 'TARGET.bin,SOURCE.bin' in capsys.readouterr().err

@@ -1,6 +1,6 @@
 """skd_bench: per-stage latency and peak memory of every pipeline on the same scans, one run.
 
-    skd_bench [--target 000000.bin --source 000001.bin]
+    skd_bench [--target 000000.bin --source 000001.bin] [--wide TARGET.bin,SOURCE.bin | none]
         [--detectors skd_fast,skd,featnet,elf,iss,random]
         [--num-keypoints 512] [--points 10000,30000,60000,90000,130000] [--k-sweep 128,...]
         [--repeats 3] [--device cpu|cuda] [--json OUT.json]
@@ -15,7 +15,10 @@ own stage timers). Stages: preprocess, detect, describe, match, RANSAC; the medi
 (``time.process_time``: the CPU may be shared; the load average is printed beside every timing).
 Each pipeline runs in its own subprocess, so its peak RSS (and CUDA peak) is its own. Scaling:
 the default (``skd_fast``) pipeline and ``iss+fpfh`` on 10k-130k input points (scan pair
-merged, then subsampled) and over K. Ratios are printed against the first detector.
+merged, then subsampled) and over K. Ratios are printed against the first detector. Wide
+baseline: the same stages on a second pair taken far apart (``--wide``; default the kitti00_wide
+scans 000000 and 000006, 11.7 m apart, where relocalisation and loop closure match), measured
+in the same processes.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 DATA = Path(__file__).resolve().parents[3] / 'shared' / 'data' / 'kitti00'
+WIDE_DATA = DATA.parent / 'kitti00_wide'
+WIDE_PAIR = f'{WIDE_DATA / "000000.bin"},{WIDE_DATA / "000006.bin"}'
 STAGES = ('preprocess', 'detect', 'describe', 'match', 'ransac')
 FPFH_ONLY = 'fpfh'
 ISS_FPFH = 'iss+fpfh'
@@ -47,6 +52,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--target', default=str(DATA / '000000.bin'), help='KITTI .bin scan')
     p.add_argument('--source', default=str(DATA / '000001.bin'), help='KITTI .bin scan')
     p.add_argument('--detectors', default='skd_fast,skd,featnet,elf,iss,random')
+    p.add_argument(
+        '--wide',
+        default=WIDE_PAIR if WIDE_DATA.is_dir() else 'none',
+        help="TARGET.bin,SOURCE.bin taken far apart, or 'none' (default: kitti00_wide 0 and 6)",
+    )
     p.add_argument('--num-keypoints', type=int, default=512)
     p.add_argument('--points', default='10000,30000,60000,90000,130000')
     p.add_argument('--k-sweep', default='128,256,512,1024')
@@ -217,6 +227,9 @@ def worker(args: argparse.Namespace) -> dict:
         'rss_after_load_mb': base_rss,
         'peak_rss_mb': _rss_mb(),
     }
+    if args.wide != 'none':
+        far_target, far_source = (read_bin(path, 'kitti')[0] for path in args.wide.split(','))
+        result['wide_stages'] = measure(run, far_target, far_source, args.repeats)
     if args.device.startswith('cuda'):
         import torch
 
@@ -250,6 +263,7 @@ def run_all(args: argparse.Namespace) -> dict:
             'load_average_start': list(os.getloadavg()),
         },  # fmt: skip
         'command': ' '.join(['skd_bench', *sys.argv[1:]]),
+        'wide': args.wide,
         'num_keypoints': args.num_keypoints,
         'device': args.device,
         'methods': {},
@@ -258,7 +272,7 @@ def run_all(args: argparse.Namespace) -> dict:
     passed = ['--target', args.target, '--source', args.source, '--num-keypoints',
               str(args.num_keypoints), '--points', args.points, '--k-sweep', args.k_sweep,
               '--scaling', args.scaling, '--repeats', str(args.repeats),
-              '--device', args.device]  # fmt: skip
+              '--device', args.device, '--wide', args.wide]  # fmt: skip
     for method in methods:
         print(f'skd_bench: {method} ...', file=sys.stderr, flush=True)
         done = subprocess.run(
@@ -285,19 +299,14 @@ def format_report(results: dict) -> str:
         f'Two scans per run (target + source), K = {k}, median ms (wall / CPU). '
         f'{results["machine"]["cpus"]} CPUs, device {results["device"]}.',
         '',
-        '| pipeline | ' + ' | '.join(STAGES) + ' | total | x first | peak RSS MB | load avg |',
-        '|---' * (len(STAGES) + 5) + '|',
+        *_stage_table(methods, 'stages', first),
     ]
-    for method, r in methods.items():
-        s = r['stages']
-        cells = [
-            f'{s[x]["wall_ms"]:.0f} / {s[x]["cpu_ms"]:.0f}' if x in s else '-' for x in STAGES
-        ]
-        lines.append(
-            f'| {method} | ' + ' | '.join(cells) + f' | {s["total"]["wall_ms"]:.0f} / '
-            f'{s["total"]["cpu_ms"]:.0f} | {s["total"]["wall_ms"] / first:.2f} | '
-            f'{r["peak_rss_mb"]:.0f} | {s["load_average"]} |'
-        )
+    wide = {m: r for m, r in methods.items() if 'wide_stages' in r}
+    if wide:
+        wide_first = next(iter(wide.values()))['wide_stages']['total']['wall_ms']
+        lines += ['', f'Wide baseline ({results["wide"]}): the same stages on a pair taken far '
+                  'apart, in the same processes.', '',
+                  *_stage_table(wide, 'wide_stages', wide_first)]  # fmt: skip
     for method, r in methods.items():
         for sweep, label in (('points_sweep', 'input points'), ('k_sweep', 'K')):
             if sweep not in r:
@@ -315,10 +324,34 @@ def format_report(results: dict) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def _stage_table(methods: dict, key: str, first: float) -> list[str]:
+    """Markdown rows of the stages in ``key`` of each pipeline, with the ratio to ``first``."""
+    lines = [
+        '| pipeline | ' + ' | '.join(STAGES) + ' | total | x first | peak RSS MB | load avg |',
+        '|---' * (len(STAGES) + 5) + '|',
+    ]
+    for method, r in methods.items():
+        s = r[key]
+        cells = [
+            f'{s[x]["wall_ms"]:.0f} / {s[x]["cpu_ms"]:.0f}' if x in s else '-' for x in STAGES
+        ]
+        lines.append(
+            f'| {method} | ' + ' | '.join(cells) + f' | {s["total"]["wall_ms"]:.0f} / '
+            f'{s["total"]["cpu_ms"]:.0f} | {s["total"]["wall_ms"] / first:.2f} | '
+            f'{r["peak_rss_mb"]:.0f} | {s["load_average"]} |'
+        )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: the driver, or (``--worker``) one pipeline printing one JSON line."""
     args = parser().parse_args(argv)
-    for path in (args.target, args.source):
+    wide = [] if args.wide == 'none' else args.wide.split(',')
+    if len(wide) not in (0, 2):
+        print(f"skd_bench: error: --wide {args.wide!r}: expected TARGET.bin,SOURCE.bin or 'none'",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    for path in (args.target, args.source, *wide):
         if not Path(path).is_file():
             print(f'skd_bench: error: {path}: scan not found', file=sys.stderr)
             return 2
