@@ -16,6 +16,7 @@ skd_registration:
     min_inliers: 10             # fewer distinct inliers: failed registration
     min_inlier_ratio: 0.02      # lower inlier ratio: failed registration
     min_keypoint_overlap: 0.15  # fewer keypoints within 0.5 m of reference keypoints: failed
+    min_cloud_overlap: 0.1      # icp_refine: fewer voxels within 0.3 m of the reference: failed
     on_failure: constant_velocity  # hold | constant_velocity (pose predicted for a failed scan)
     max_failures: 3             # re-anchor the reference after this many failures in a row
     # reference scan

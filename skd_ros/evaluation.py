@@ -337,7 +337,9 @@ class _Worker:
         )
         reg = register(source.xyz, source.descriptor, target.xyz, target.descriptor, config.ransac)
         pose = pose_errors(reg.transform, transform)
-        accepted, _ = accept(reg, source.xyz, target.xyz, config.acceptance)
+        accepted, _ = accept(
+            reg, source.xyz, target.xyz, config.acceptance, source_cloud, target_cloud
+        )
         row = {
             'keypoints': [len(target), len(source)],
             'matching_score_1m': matching_score(errors),

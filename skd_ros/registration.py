@@ -11,6 +11,9 @@ every pose and judges it against the ground truth only). A pose needs enough dis
 high enough inlier ratio and a keypoint overlap: the share of the source keypoints that land
 within 0.5 m of a target keypoint under it, which no descriptor enters. On wide baselines a
 wrong pose gathers 10-30 inliers from repeated structure, yet moves few keypoints onto keypoints.
+Where the clouds are at hand, a cloud overlap too: the share of the source cloud's 0.5 m voxels
+that land within 0.3 m of the target cloud (a turned pose on a symmetric scene can pass the
+keypoint test, rarely this one).
 
 Convention: a transform ``T`` (4x4) maps points of the *source* cloud into the *target* frame,
 ``x_target = R x_source + t``, as in ``pairs_refined.txt`` where ``T_i_j`` maps scan j into scan i.
@@ -35,6 +38,8 @@ import open3d as o3d
 SAMPLE_SIZE = 3
 SOLVERS = ('ransac', 'kiss_matcher')
 KEYPOINT_OVERLAP_RADIUS_M = 0.5
+CLOUD_OVERLAP_VOXEL_M = 0.5
+CLOUD_OVERLAP_RADIUS_M = 0.3
 KISS_MATCHER_VOXEL_M = 0.3  # KISSMatcherConfig's default: its noise bounds scale with it
 
 
@@ -71,13 +76,14 @@ class AcceptanceConfig:
     min_inliers: int = 10  # distinct source points among the inliers
     min_inlier_ratio: float = 0.02
     min_keypoint_overlap: float = 0.15  # share of source keypoints within 0.5 m of a target one
+    min_cloud_overlap: float = 0.1  # share of source cloud voxels within 0.3 m (clouds given)
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first field out of range."""
         if not self.min_inliers >= SAMPLE_SIZE:
             raise ValueError(f'min_inliers={self.min_inliers}: must be >= {SAMPLE_SIZE} (a rigid '
                              'transform needs 3)')  # fmt: skip
-        for name in ('min_inlier_ratio', 'min_keypoint_overlap'):
+        for name in ('min_inlier_ratio', 'min_keypoint_overlap', 'min_cloud_overlap'):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f'{name}={getattr(self, name)}: must be in [0, 1]')
 
@@ -389,13 +395,33 @@ def keypoint_overlap(
     return float(np.mean(distance < radius))
 
 
+def cloud_overlap(
+    source_cloud: np.ndarray,
+    target_cloud: np.ndarray,
+    transform: np.ndarray,
+    voxel: float = CLOUD_OVERLAP_VOXEL_M,
+    radius: float = CLOUD_OVERLAP_RADIUS_M,
+) -> float:
+    """Share of the source cloud's ``voxel`` cells within ``radius`` of the target cloud."""
+    source = _o3d_cloud(source_cloud).voxel_down_sample(voxel).transform(transform)
+    if len(source.points) == 0 or len(target_cloud) == 0:
+        return 0.0
+    distance = np.asarray(source.compute_point_cloud_distance(_o3d_cloud(target_cloud)))
+    return float(np.mean(distance < radius))
+
+
 def accept(
     result: RegistrationResult,
     source_xyz: np.ndarray,
     target_xyz: np.ndarray,
     config: AcceptanceConfig | None = None,
+    source_cloud: np.ndarray | None = None,
+    target_cloud: np.ndarray | None = None,
 ) -> tuple[bool, str]:
-    """Judge a ``register`` result by ``config`` (module docstring): (accepted, the reason)."""
+    """Judge a ``register`` result by ``config`` (module docstring): (accepted, the reason).
+
+    The cloud overlap is checked only when both clouds are given.
+    """
     config = config or AcceptanceConfig()
     distinct = result.distinct_inliers or 0
     if not result.success or distinct < config.min_inliers:
@@ -409,6 +435,13 @@ def accept(
         return False, (
             f'keypoint overlap {overlap:.3f} < min_keypoint_overlap {config.min_keypoint_overlap}'
         )
+    if source_cloud is not None and target_cloud is not None and config.min_cloud_overlap > 0:
+        dense = cloud_overlap(source_cloud, target_cloud, result.transform)
+        if dense < config.min_cloud_overlap:
+            return (
+                False,
+                f'cloud overlap {dense:.3f} < min_cloud_overlap {config.min_cloud_overlap}',
+            )
     return True, 'registered'
 
 

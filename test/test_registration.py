@@ -9,6 +9,7 @@ from skd_ros.registration import (
     AcceptanceConfig,
     RansacConfig,
     accept,
+    cloud_overlap,
     kabsch,
     keypoint_overlap,
     match_descriptors,
@@ -181,3 +182,20 @@ def test_keypoint_overlap_and_the_acceptance_rule():
     assert not ok and reason == 'keypoint overlap 0.500 < min_keypoint_overlap 0.6'
     with pytest.raises(ValueError, match='min_keypoint_overlap'):
         AcceptanceConfig(min_keypoint_overlap=2.0).validate()
+
+
+def test_cloud_overlap_refuses_a_pose_the_keypoints_alone_accept():
+    """Keypoints on a symmetric layout agree under a 180 deg turn; the clouds around do not."""
+    rng = np.random.default_rng(5)
+    keypoints = np.array([[x, y, 0.0] for x in (-10, -5, 5, 10) for y in (-10, -5, 5, 10)])
+    cloud = np.r_[keypoints, rng.uniform([-20, -20, 0], [20, 0, 3], (4000, 3))]  # one side
+    turn = to_matrix(_rotation(math.pi), np.zeros(3))
+    assert keypoint_overlap(keypoints, keypoints, turn) == 1.0
+    assert cloud_overlap(cloud, cloud, np.eye(4)) > 0.99  # voxel averages: a few off
+    assert cloud_overlap(cloud, cloud, turn) < 0.1
+    result = register(keypoints, np.eye(16), keypoints, np.eye(16))
+    result.transform = turn  # the turned pose, which the keypoints cannot tell apart
+    result.distinct_inliers, result.inlier_ratio, result.success = 16, 1.0, True
+    assert accept(result, keypoints, keypoints) == (True, 'registered')
+    ok, reason = accept(result, keypoints, keypoints, None, cloud, cloud)
+    assert not ok and reason.startswith('cloud overlap') and 'min_cloud_overlap 0.1' in reason

@@ -11,7 +11,8 @@ fewer than ``min_inliers`` inliers (distinct source points: a garbage cloud whos
 matches a dense cluster of reference keypoints gathers many inliers on that point alone), an
 inlier ratio below ``min_inlier_ratio``, or fewer than ``min_keypoint_overlap`` of the scan's
 keypoints within 0.5 m of a reference keypoint under the pose (a wrong pose found on repeated
-structure). Its
+structure), or, where the raw clouds are kept (``icp_refine``), fewer than
+``min_cloud_overlap`` of the scan's 0.5 m voxels within 0.3 m of the reference cloud. Its
 scan gets a *predicted* pose (``on_failure='hold'``: the previous pose; ``'constant_velocity'``:
 the previous pose times the last good per-scan motion) and never becomes a reference, so a bad
 registration cannot enter the pose chain; the next scan is matched against the last good
@@ -56,6 +57,7 @@ class OdometryConfig:
     min_inliers: int = AcceptanceConfig.min_inliers
     min_inlier_ratio: float = AcceptanceConfig.min_inlier_ratio
     min_keypoint_overlap: float = AcceptanceConfig.min_keypoint_overlap
+    min_cloud_overlap: float = AcceptanceConfig.min_cloud_overlap
     on_failure: str = 'constant_velocity'
     max_failures: int = 3
     match_to: str = 'previous'
@@ -68,7 +70,12 @@ class OdometryConfig:
     @property
     def acceptance(self) -> AcceptanceConfig:
         """The acceptance rule these fields make."""
-        return AcceptanceConfig(self.min_inliers, self.min_inlier_ratio, self.min_keypoint_overlap)
+        return AcceptanceConfig(
+            self.min_inliers,
+            self.min_inlier_ratio,
+            self.min_keypoint_overlap,
+            self.min_cloud_overlap,
+        )
 
     def validate(self) -> None:
         """Raise OdometryConfigError naming the first bad field."""
@@ -148,7 +155,9 @@ class OdometryChain:
             self.config.mutual,
             self.config.solver,
         )
-        ok, status = accept(result, xyz, reference.xyz, self.config.acceptance)
+        ok, status = accept(
+            result, xyz, reference.xyz, self.config.acceptance, cloud, reference.cloud
+        )
         if not ok:
             return self._fail(previous, status, result, Frame(xyz, descriptor, cloud, previous))
         transform, fitness = result.transform, None

@@ -68,6 +68,10 @@ ODOMETRY_PARAMETERS = {
         'a registration moving fewer of the keypoints within 0.5 m of reference keypoints is a '
         'failure'
     ),
+    'min_cloud_overlap': (
+        'icp_refine: a registration moving fewer of the scan voxels within 0.3 m of the reference '
+        'cloud is a failure'
+    ),
     'on_failure': "pose of a failed scan: 'hold' (previous pose) or 'constant_velocity'",
     'max_failures': 're-anchor the reference at the current scan after this many failures',
     'match_to': "register each scan to the 'previous' scan or to the current 'keyframe'",
