@@ -107,8 +107,9 @@ def summary_markdown(results: dict, title: str = 'skd_replay results') -> str:
         "## The product's registration (what skd_registration would hand on)",
         '',
         'The same poses, kept only where the acceptance rule of `skd_registration` accepts them '
-        '(distinct inliers, inlier ratio, keypoint overlap: `skd_ros.registration.accept`); '
-        'wrong: accepted but outside the success bounds; flipped: accepted with RRE > 90 deg.',
+        '(distinct inliers, inlier ratio, keypoint overlap, and cloud overlap as with its '
+        '`icp_refine`: `skd_ros.registration.accept`); wrong: accepted but outside the success '
+        'bounds; flipped: accepted with RRE > 90 deg.',
         '',
         '| detector + descriptor | K | accepted | right | wrong | flipped |',
         '|---|---|---|---|---|---|',
