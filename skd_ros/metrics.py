@@ -25,7 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from skd_ros.registration import match_descriptors, nearest_neighbors, transform_points
+from skd_ros.registration import (
+    keypoint_overlap,
+    match_descriptors,
+    nearest_neighbors,
+    transform_points,
+)
 
 OVERLAP_RADIUS_M = 0.75
 REPEATABILITY_RADIUS_M = 0.5
@@ -120,12 +125,13 @@ def repeatability(
     transform: np.ndarray,
     radius: float = REPEATABILITY_RADIUS_M,
 ) -> float:
-    """USIP relative repeatability of one pair (0.0 when the anchor cloud has no keypoints)."""
+    """USIP relative repeatability of one pair (0.0 when the anchor cloud has no keypoints).
+
+    The share of anchor keypoints near a warped keypoint of the other cloud: the registration's
+    keypoint overlap with the anchor in the source's place.
+    """
     anchor_xyz = np.asarray(anchor_xyz, dtype=np.float64).reshape(-1, 3)
-    if len(anchor_xyz) == 0:
-        return 0.0
-    dist, _ = nearest_neighbors(anchor_xyz, transform_points(other_xyz, transform))
-    return float(np.mean(dist < radius))
+    return keypoint_overlap(anchor_xyz, transform_points(other_xyz, transform), np.eye(4), radius)
 
 
 def registration_success(

@@ -151,6 +151,7 @@ def ground_truth_pairs(
                 f'{config.pairs_file}: pair {bad[0]} indexes beyond the {num_scans} scans of '
                 f'{config.input}'
             )
+        pairs = pairs[: config.max_pairs]
     else:
         poses = dataset_poses
         if config.poses_file is not None:
@@ -163,7 +164,6 @@ def ground_truth_pairs(
                 '--poses FILE'
             )
         pairs = pairs_from_poses(poses, config.pair_mode, config.max_pairs)
-    pairs = pairs[: config.max_pairs]
     if not pairs:
         raise ReplayError(f'{config.input}: no pairs with ground truth ({config.pair_mode})')
     return pairs

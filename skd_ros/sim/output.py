@@ -83,8 +83,7 @@ def write_kitti(
     """Write `frames` to the KITTI layout in folder `path` (call `prepare_output` first)."""
     path = Path(path)
     (path / 'velodyne').mkdir(parents=True, exist_ok=True)
-    (path / 'README.md').write_text(_README)
-    (path / 'sim.yaml').write_text(yaml.safe_dump(asdict(config), sort_keys=True))
+    _describe_folder(path, _README, config)
     with open(path / 'poses.txt', 'w') as poses, open(path / 'times.txt', 'w') as times:
         for frame in frames:
             p = frame.scan.points
@@ -141,8 +140,7 @@ def write_pair_set(
     """Write `pairs` as a pair-set folder at `path` (module docstring; `prepare_output` first)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    (path / 'README.md').write_text(_PAIRS_README)
-    (path / 'sim.yaml').write_text(yaml.safe_dump(asdict(config), sort_keys=True))
+    _describe_folder(path, _PAIRS_README, config)
     written = []
     for n, pair in enumerate(pairs):
         for index, xyz in ((2 * n, pair.target), (2 * n + 1, pair.source)):
@@ -157,3 +155,9 @@ def write_pair_set(
         f'{config.positive_min_m:g}-{config.positive_max_m:g} m apart, seed {config.seed}'
     )
     write_pairs(path / 'pairs.txt', written, comment=comment)
+
+
+def _describe_folder(path: Path, readme: str, config: SequenceConfig | SamplerConfig) -> None:
+    """Write the folder's README.md and sim.yaml (the settings that made it)."""
+    (path / 'README.md').write_text(readme)
+    (path / 'sim.yaml').write_text(yaml.safe_dump(asdict(config), sort_keys=True))
