@@ -13,6 +13,7 @@ import argparse
 import shlex
 import sys
 
+from skd_ros.nn.featnet import PRECISIONS
 from skd_ros.nn.skd_fast import FastConfig
 from skd_ros.train.adapt import AdaptConfig, run_adapt
 from skd_ros.train.context_loop import ContextTrainConfig, train_context
@@ -20,6 +21,7 @@ from skd_ros.train.data import SIM_SOURCES, PairConfig
 from skd_ros.train.fast_data import FastDataConfig, build_fast_cache
 from skd_ros.train.fast_loop import FastTrainConfig, train_fast
 from skd_ros.train.featnet_loop import FeatNetTrainConfig, train_featnet
+from skd_ros.train.pair_cache import PairCacheConfig, build_pair_cache
 from skd_ros.train.skd_data import SkdDataConfig, build_cache
 from skd_ros.train.skd_loop import SkdTrainConfig, ablation, train_skd
 
@@ -39,6 +41,29 @@ def _pair_config(args: argparse.Namespace, sim_fraction: float) -> PairConfig:
         num_clusters=args.num_clusters,
         sim_fraction=sim_fraction,
     )
+
+
+def _add_pairs(sub: argparse._SubParsersAction) -> None:
+    d = PairCacheConfig()
+    ap = sub.add_parser('pairs', help='render simulated training pairs once, for featnet')
+    ap.add_argument('out', help='cache folder (resumable; a larger --pairs-per-source extends it)')
+    ap.add_argument('--sources', choices=sorted(SIM_SOURCES), default=d.sources)
+    ap.add_argument('--pairs-per-source', type=int, default=d.pairs_per_source)
+    ap.add_argument('--positive-max-m', type=float, default=d.positive_max_m)
+    ap.add_argument('--crop-radius-m', type=float, default=d.crop_radius_m)
+    ap.add_argument('--voxel-m', type=float, default=d.voxel_m)
+    ap.set_defaults(run=_run_pairs)
+
+
+def _run_pairs(args: argparse.Namespace) -> None:
+    cfg = PairCacheConfig(
+        sources=args.sources,
+        pairs_per_source=args.pairs_per_source,
+        positive_max_m=args.positive_max_m,
+        crop_radius_m=args.crop_radius_m,
+        voxel_m=args.voxel_m,
+    )
+    print(f'pair cache: {build_pair_cache(args.out, cfg)}')
 
 
 def _add_featnet(sub: argparse._SubParsersAction) -> None:
@@ -87,6 +112,15 @@ def _add_featnet(sub: argparse._SubParsersAction) -> None:
     ap.add_argument(
         '--init-weights', default=d.init_weights, help='featnet.pt to fine-tune from (new run)'
     )
+    ap.add_argument(
+        '--pair-cache', default=d.pair_cache, help='simulated pairs from `skd_train pairs` DIR'
+    )
+    ap.add_argument(
+        '--precision',
+        choices=PRECISIONS,
+        default=d.precision,
+        help='autocast of forward/backward (auto: bf16 where the CPU multiplies it natively)',
+    )
     ap.set_defaults(run=_run_featnet)
 
 
@@ -111,6 +145,8 @@ def _run_featnet(args: argparse.Namespace) -> None:
         orient_weight=args.orient_weight,
         init_weights=args.init_weights,
         sim_sources=args.sim_sources,
+        pair_cache=args.pair_cache,
+        precision=args.precision,
         pair=pair,
     )
     out = train_featnet(cfg, resume=args.resume)
@@ -392,6 +428,7 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of ``skd_train``."""
     parser = argparse.ArgumentParser(prog='skd_train', description=__doc__)
     sub = parser.add_subparsers(dest='command', required=True)
+    _add_pairs(sub)
     _add_featnet(sub)
     _add_context(sub)
     _add_skd(sub)

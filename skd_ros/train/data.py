@@ -43,14 +43,19 @@ class SimSource:
     seed: int
     negative_min_m: float = 50.0
 
-    def sampler(self, negatives: bool = True) -> PairSampler:
-        """Return the endless pair stream of this source (``negatives``: with far scans)."""
+    def sampler(self, negatives: bool = True, positive_max_m: float = 5.0) -> PairSampler:
+        """Return the endless pair stream of this source.
+
+        ``negatives``: with far scans. ``positive_max_m``: the farthest positive, capped at
+        the source's ``negative_min_m`` (a positive must be nearer than any negative).
+        """
         return PairSampler(
             SamplerConfig(
                 seed=self.seed,
                 sensor=self.sensor,
                 world=self.world,
                 rig=self.rig,
+                positive_max_m=min(positive_max_m, self.negative_min_m),
                 negative_min_m=self.negative_min_m if negatives else None,
             )
         )
@@ -81,16 +86,23 @@ HELD_OUT_SENSORS = ('vlp16', 'os0-128')
 HELD_OUT_WORLDS = ('indoor',)
 
 
-def sim_samplers(sources: str = 'streets', seed_offset: int = 0) -> list[PairSampler]:
+def sim_samplers(
+    sources: str = 'streets', seed_offset: int = 0, positive_max_m: float = 5.0
+) -> list[PairSampler]:
     """Return the simulated-pair streams ``SIM_SOURCES[sources]``, sampler seeds + offset."""
     if sources not in SIM_SOURCES:
         raise DataError(f'unknown simulated sources {sources!r}: one of {sorted(SIM_SOURCES)}')
-    return [replace(s, seed=s.seed + seed_offset).sampler() for s in SIM_SOURCES[sources]]
+    return [
+        replace(s, seed=s.seed + seed_offset).sampler(positive_max_m=positive_max_m)
+        for s in SIM_SOURCES[sources]
+    ]
 
 
-def sim_validation_samplers(sources: str = 'streets') -> list[PairSampler]:
+def sim_validation_samplers(
+    sources: str = 'streets', positive_max_m: float = 5.0
+) -> list[PairSampler]:
     """Return the same streams in other worlds (sampler seed + 1000): validation only."""
-    return sim_samplers(sources, seed_offset=1000)
+    return sim_samplers(sources, seed_offset=1000, positive_max_m=positive_max_m)
 
 
 class DataError(ValueError):

@@ -6,6 +6,9 @@ loss, regressed orientation rotates the neighbourhoods), with random yaw in [0, 
 The positive cloud's keypoints are the anchor keypoints warped by the known pose; with
 ``corr_weight`` > 0 a symmetric InfoNCE term over those exact correspondences is added, with
 ``orient_weight`` > 0 (stage 2) a term that asks the regressed orientation to turn with the yaw.
+Simulated triplets come live from the simulator or, with ``pair_cache``, from pairs rendered
+once by ``skd_train pairs`` (its positives' reach then also sets the simulated validation's);
+forward and backward run under autocast at ``precision`` (bf16 where the CPU has it).
 Rank 0 writes ``<out>/checkpoint.pt`` (resumable), ``<out>/featnet.pt`` (weights only),
 ``<out>/featnet_best.pt`` (the best validation sum, real + simulated, since this process started),
 ``<out>/log.jsonl`` (one line per step, plus validation lines) and ``<out>/config.json``.
@@ -26,7 +29,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from skd_ros.nn.featnet import FeatNet, FeatNetConfig
+from skd_ros.nn.featnet import PRECISIONS, FeatNet, FeatNetConfig, inference_dtype
 from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
 from skd_ros.train.data import (
     SIM_SOURCES,
@@ -41,6 +44,7 @@ from skd_ros.train.losses import (
     orientation_equivariance,
     weighted_triplet_loss,
 )
+from skd_ros.train.pair_cache import CachedPairs
 
 HOLDOUT_SCANS = ('kitti_object_testing_000005', 'nuscenes_n015-2018-07-24-11-22-45+0800')
 
@@ -73,6 +77,8 @@ class FeatNetTrainConfig:
     temperature: float = 0.1
     init_weights: str = ''  # '' -> random init; else a FeatNet.save file to fine-tune from
     sim_sources: str = 'streets'  # key of skd_ros.train.data.SIM_SOURCES
+    pair_cache: str = ''  # '' -> simulate pairs live; else a `skd_train pairs` folder
+    precision: str = 'auto'  # autocast dtype of forward/backward (nn.featnet.inference_dtype)
     pair: PairConfig = field(default_factory=PairConfig)
     model: FeatNetConfig = field(default_factory=FeatNetConfig)
 
@@ -92,6 +98,8 @@ class FeatNetTrainConfig:
             raise TrainError(
                 f'sim_sources must be one of {sorted(SIM_SOURCES)}: {self.sim_sources!r}'
             )
+        if self.precision not in PRECISIONS:
+            raise TrainError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')
 
 
 class TripletObjective(nn.Module):
@@ -239,9 +247,17 @@ def train_featnet(
         net.load_state_dict(FeatNet.load(cfg.init_weights).state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     step = 0
+    cache = CachedPairs(cfg.pair_cache) if cfg.pair_cache else None
+    if cache is not None and cache.meta['sources'] != cfg.sim_sources:
+        raise TrainError(
+            f'{cfg.pair_cache} holds sim_sources {cache.meta["sources"]!r}, the run names '
+            f'{cfg.sim_sources!r} (its validation worlds follow sim_sources)'
+        )
     if sampler is None:
         scans = load_real_scans(Path(cfg.data_root), exclude=cfg.holdout)
-        sims = sim_samplers(cfg.sim_sources) if cfg.pair.sim_fraction > 0 else None
+        sims = None
+        if cfg.pair.sim_fraction > 0:
+            sims = [cache] if cache is not None else sim_samplers(cfg.sim_sources)
         sampler = TripletSampler(scans, cfg.pair, seed=cfg.seed * 1000 + rank, sims=sims)
     if ckpt is not None:
         net.load_state_dict(ckpt['model'])
@@ -265,10 +281,12 @@ def train_featnet(
     sim_val = None
     if rank == 0 and cfg.pair.sim_fraction > 0:
         sim_pair = replace(cfg.pair, random_yaw=True, sim_fraction=1.0)
-        sims_val = sim_validation_samplers(cfg.sim_sources)
+        reach = cache.meta['positive_max_m'] if cache is not None else 5.0  # as trained
+        sims_val = sim_validation_samplers(cfg.sim_sources, positive_max_m=reach)
         sim_val = TripletSampler({}, sim_pair, seed=54321, sims=sims_val).batch(cfg.val_triplets)
 
     objective = TripletObjective(net, cfg)
+    autocast_dtype = inference_dtype(cfg.precision, device)
     model = objective
     if world > 1:
         model = nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
@@ -287,7 +305,12 @@ def train_featnet(
             sampler.config = replace(cfg.pair, random_yaw=True)
         net.train()
         batch = {k: v.to(device) for k, v in sampler.batch(cfg.batch_size).items()}
-        losses = model(batch, stage2)
+        with torch.autocast(
+            torch.device(device).type,
+            dtype=autocast_dtype,
+            enabled=autocast_dtype != torch.float32,
+        ):
+            losses = model(batch, stage2)
         opt.zero_grad(set_to_none=True)
         losses['loss'].backward()
         opt.step()
