@@ -25,6 +25,7 @@ from skd_ros.sim import (
     write_kitti,
 )
 from skd_ros.sim.stats import ground_mask, kitti_scans, ring_count
+from skd_ros.sim.trajectory import _route
 from skd_ros.tools import simulate
 
 FAST = dict(n_scans=3, azimuth_steps=360)  # coarse sensor for tests that need no full scan
@@ -135,6 +136,32 @@ def test_trajectory_is_drivable_and_revisits():
     distance = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1)
     far_in_time = np.abs(np.arange(len(t))[:, None] - np.arange(len(t))[None]) > 300
     assert np.any((distance < 5.0) & far_in_time)  # the opening loop comes back
+
+
+def test_laps_revisit_the_first_block_and_a_shared_world_shares_its_frame():
+    base = SequenceConfig(
+        seed=1,
+        n_scans=200,
+        world='indoor',
+        rig='legged',
+        rate_hz=1.0,
+        world_seed=7,
+        laps=3,
+        pose_frame='world',
+        **{'azimuth_steps': 360},
+    )
+    one = Sequence(base)
+    nodes = _route(one.world, np.random.default_rng(0), min_length=1.0, laps=3)
+    assert nodes[:5] == nodes[4:9] == nodes[8:13] and nodes[0] == nodes[4]  # 3 laps of a block
+    two = Sequence(replace(base, seed=2))
+    assert np.array_equal(one.world.mesh.vertices, two.world.mesh.vertices)  # one world
+    assert not np.allclose(one.poses[:5], two.poses[:5])  # another route
+    first = Sequence(replace(base, pose_frame='first'))
+    np.testing.assert_allclose(first.poses, np.linalg.inv(one.poses[0]) @ one.poses, atol=1e-9)
+    assert not np.array_equal(Sequence(replace(base, world_seed=None)).world.mesh.vertices,
+                              one.world.mesh.vertices)  # fmt: skip
+    with pytest.raises(SimConfigError, match='pose_frame'):
+        replace(base, pose_frame='odom')
 
 
 def test_kitti_output_is_deterministic_and_reads_back(tmp_path):

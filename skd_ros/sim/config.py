@@ -32,6 +32,7 @@ SCENE_STYLES = ('indoor', 'construction', 'forest')  # walkable scenes beyond st
 WORLD_NAMES = WORLD_STYLES + SCENE_STYLES
 SENSOR_NAMES = ('hdl64', 'os1-128', 'hdl32', 'vlp16', 'os0-128', 'os1-64', 'xt32', 'livox')
 RIG_NAMES = ('car', 'handheld', 'legged')
+POSE_FRAMES = ('first', 'world')
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,11 @@ class SequenceConfig:
     motion_distortion: each azimuth column is cast from the pose at its own firing time.
     azimuth_steps: override the sensor's azimuth resolution (columns per revolution), e.g. for
     fast tests; None keeps the preset.
+    world_seed: the world's seed (None: `seed`), so two drives can share a world. laps: drive
+    round the first block this many times before the random walk (0: once; more: loops to
+    close). rate_hz: scans per second (None: the sensor's rate; less keeps fewer scans per
+    metre). pose_frame: 'first' (poses relative to the first scan, as KITTI) or 'world' (the
+    world's frame, which every drive of one world shares).
     """
 
     seed: int = 0
@@ -66,6 +72,10 @@ class SequenceConfig:
     noise: bool = True
     motion_distortion: bool = False
     azimuth_steps: int | None = None
+    world_seed: int | None = None
+    laps: int = 0
+    rate_hz: float | None = None
+    pose_frame: str = 'first'
 
     def __post_init__(self) -> None:
         check_range('seed', self.seed, 0, 2**63 - 1)
@@ -75,6 +85,12 @@ class SequenceConfig:
         check_choice('rig', self.rig, RIG_NAMES)
         if self.azimuth_steps is not None:
             check_range('azimuth_steps', self.azimuth_steps, 8, 100_000)
+        if self.world_seed is not None:
+            check_range('world_seed', self.world_seed, 0, 2**63 - 1)
+        check_range('laps', self.laps, 0, 100)
+        if self.rate_hz is not None:
+            check_range('rate_hz', self.rate_hz, 0.1, 100.0)
+        check_choice('pose_frame', self.pose_frame, POSE_FRAMES)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """A simulated drive (or walk): scans at the sensor rate along a random route, exact poses.
 
 Poses are T_world_sensor with the world frame equal to the first scan's sensor frame (as KITTI
-poses start at the identity); `Frame.pose` is exactly the pose every ray of that scan (or, with
-motion distortion, its first column) was cast from. Scan k is stamped k / rate seconds after
+poses start at the identity), or the generated world's own frame (`pose_frame='world'`, shared
+by every drive of one world); `Frame.pose` is exactly the pose every ray of that scan (or,
+with motion distortion, its first column) was cast from. Scan k is stamped k / rate seconds after
 the start; all randomness of scan k comes from the generator seeded by (seed, k), so scans do
 not depend on each other. The rig (`skd_ros.sim.rig`) sets the sensor's height, speed, own
 motion (drawn from the generator seeded by (seed, 0x71C)) and occluding body.
@@ -41,18 +42,21 @@ class Sequence:
             sensor = sensor.with_azimuth_steps(config.azimuth_steps)
         self.sensor: SensorModel = sensor if config.noise else sensor.noise_free()
         self.rig: RigModel = rig_model(config.rig)
-        self.world: World = make_world(WorldConfig(config.world, config.seed))
-        period = 1.0 / self.sensor.rate_hz
+        world_seed = config.seed if config.world_seed is None else config.world_seed
+        self.world: World = make_world(WorldConfig(config.world, world_seed))
+        period = 1.0 / (config.rate_hz or self.sensor.rate_hz)
         self.trajectory: Trajectory = make_trajectory(
             self.world, np.random.default_rng([config.seed, 0x7A]), (config.n_scans + 1) * period,
             self.rig.sensor_height_m(self.sensor.mount_height_m), self.rig.speed_ms,
-            self.rig.motion(np.random.default_rng([config.seed, 0x71C])),
+            self.rig.motion(np.random.default_rng([config.seed, 0x71C])), laps=config.laps,
         )  # fmt: skip
         self.times = np.arange(config.n_scans) * period
         world_poses = self.trajectory.pose_at(self.times)
-        origin = np.linalg.inv(world_poses[0])
-        self.poses = origin @ world_poses  # (N, 4, 4)
-        self.poses[0] = np.eye(4)  # exactly, not up to rounding
+        if config.pose_frame == 'world':
+            self.poses = world_poses
+        else:
+            self.poses = np.linalg.inv(world_poses[0]) @ world_poses  # (N, 4, 4)
+            self.poses[0] = np.eye(4)  # exactly, not up to rounding
         self.simulator = LidarSimulator(self.world.mesh, self.sensor, np.array(self.rig.body))
 
     def __len__(self) -> int:

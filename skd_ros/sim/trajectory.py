@@ -1,7 +1,8 @@
 """Trajectories on a world's road grid (or corridors, aisles, trails), and sensor poses.
 
 A route starts with a loop around one block (so a drive of a few hundred metres revisits its
-start), then walks the inner road grid at random without U-turns, which brings more revisits.
+start; `laps` loops for more), then walks the inner road grid at random without U-turns, which
+brings more revisits.
 The route is a polyline on the right-hand lane with circular-arc corners; the speed follows the
 cruise speed on straights and is limited on arcs by lateral acceleration, with bounded
 acceleration and braking. Poses put the sensor `mount_height` above the terrain along its
@@ -80,13 +81,15 @@ def make_trajectory(
     mount_height: float,
     speed_ms: tuple[float, float] | None = None,
     motion: RigMotion | None = None,
+    laps: int = 0,
 ) -> Trajectory:
     """Return a random drive on `world`'s inner road grid lasting at least `duration_s` s.
 
     speed_ms: (min, max) cruise speed (None: the world's vehicle speeds). motion: the rig's.
+    laps: times round the first block before the random walk (0 and 1: once).
     """
     lo, hi = world.cruise_speed_ms if speed_ms is None else speed_ms
-    nodes = _route(world, rng, min_length=duration_s * hi + 100.0)
+    nodes = _route(world, rng, min_length=duration_s * hi + 100.0, laps=max(laps, 1))
     xy, heading, curvature, segment = _path(world, nodes, rng)
     start = int(rng.uniform(0.3, 0.7) * np.count_nonzero(segment == 0))  # start mid-block
     xy, heading, curvature, segment = (
@@ -106,15 +109,17 @@ def make_trajectory(
     return Trajectory(world, mount_height, t, xy, heading, speed, motion)
 
 
-def _route(world: World, rng: np.random.Generator, min_length: float) -> list[tuple[int, int]]:
-    """Grid nodes (i, j) on the inner roads: a loop around one block, then a random walk."""
+def _route(
+    world: World, rng: np.random.Generator, min_length: float, laps: int = 1
+) -> list[tuple[int, int]]:
+    """Grid nodes (i, j) on the inner roads: `laps` loops around one block, then a random walk."""
     nx, ny = len(world.road_x), len(world.road_y)
     inner = {(i, j) for i in range(1, nx - 1) for j in range(1, ny - 1)}
     i, j = int(rng.integers(1, nx - 2)), int(rng.integers(1, ny - 2))
     loop = [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1), (i, j)]
     if rng.random() < 0.5:
         loop = loop[::-1]
-    nodes = list(loop)
+    nodes = list(loop) + list(loop[1:]) * (laps - 1)
 
     def length(a, b):
         return abs(world.road_x[a[0]] - world.road_x[b[0]]) + abs(

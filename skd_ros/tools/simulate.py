@@ -2,10 +2,13 @@
 
 skd_simulate --out DIR --scans 100 --seed 0 --sensor hdl64 --world urban --rig car --format kitti
 skd_simulate --out DIR --pairs 20 --pair-distance 5:30 --seed 0 --sensor vlp16 --world indoor
+skd_simulate --out DIR --scans 300 --seed 1 --world-seed 7 --laps 2 --rate-hz 2 --pose-frame world
 
 With --pairs, DIR gets N pairs of scans MIN..MAX metres apart with their exact transforms (half
 of them facing opposite ways, as on a revisit), in the layout `skd_replay DIR --pairs
 DIR/pairs.txt` reads (`skd_ros.sim.output.write_pair_set`); the worlds come from the seed.
+With --world-seed two drives (their own --seed: route and noise) share one world, and with
+--pose-frame world their poses share its frame: a map of one, a relocalisation test of the other.
 """
 
 import argparse
@@ -15,6 +18,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from skd_ros.sim.config import (
+    POSE_FRAMES,
     RIG_NAMES,
     SENSOR_NAMES,
     WORLD_NAMES,
@@ -49,6 +53,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument('--no-noise', action='store_true', help='exact geometry: no noise, dropouts')
     p.add_argument('--motion-distortion', action='store_true', help='cast columns while moving')
     p.add_argument('--azimuth-steps', type=int, help="override the sensor's columns per turn")
+    p.add_argument('--world-seed', type=int, help='seed of the world (default: --seed)')
+    p.add_argument('--laps', type=int, default=0, help='laps round the first block (loops)')
+    p.add_argument('--rate-hz', type=float, help="scans per second (default: the sensor's)")
+    p.add_argument(
+        '--pose-frame', default='first', choices=POSE_FRAMES,
+        help="poses relative to the first scan (KITTI) or in the world's frame",
+    )  # fmt: skip
     p.add_argument('--topic', default='/points', help='bag: PointCloud2 topic')
     p.add_argument('--odom-topic', default='/ground_truth/odom', help='bag: Odometry topic')
     p.add_argument('--frame-id', default='lidar', help='bag: sensor frame id')
@@ -65,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
         config = SequenceConfig(
             seed=args.seed, n_scans=args.scans, sensor=args.sensor, world=args.world,
             rig=args.rig, noise=not args.no_noise, motion_distortion=args.motion_distortion,
-            azimuth_steps=args.azimuth_steps,
+            azimuth_steps=args.azimuth_steps, world_seed=args.world_seed, laps=args.laps,
+            rate_hz=args.rate_hz, pose_frame=args.pose_frame,
         )  # fmt: skip
         prepare_output(args.out, args.format, args.overwrite)
     except (SimConfigError, FileExistsError) as error:
