@@ -35,6 +35,7 @@ setup(
         'open3d>=0.18',
         'rosbags>=0.10',
         'mcap>=1.1',
+        'zstandard>=0.20',  # mcap's chunk compression: map_file names its errors
         'tqdm>=4.60',
         'matplotlib>=3.7',
     ],
