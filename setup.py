@@ -55,6 +55,7 @@ setup(
             'skd_simulate = skd_ros.tools.simulate:main',
             'skd_bench = skd_ros.tools.bench:main',
             'skd_odometry_eval = skd_ros.tools.odometry_eval:main',
+            'skd_map = skd_ros.tools.map:main',
             'skd_demo = skd_ros.nodes.demo:main',
         ],
     },

@@ -28,7 +28,9 @@ from tqdm import tqdm
 from skd_ros.datasets import open_dataset, read_pairs
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.kiss import KissIcpConfig, kiss_icp_poses
-from skd_ros.nodes.odometry import OdometryChain, OdometryConfig, OdometryConfigError
+from skd_ros.mapping.loops import loop_metrics
+from skd_ros.mapping.mapper import Mapper, MapperConfig
+from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import ConfigError, Pipeline, PipelineConfig
 from skd_ros.registration import SOLVERS
 from skd_ros.replay import machine, new_run_dir
@@ -53,6 +55,8 @@ class OdometryEvalConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     kiss_icp: KissIcpConfig | None = field(default_factory=KissIcpConfig)  # None: not run
+    loop_closure: bool = False  # also each chain with the keypoint map's loops closed
+    mapper: MapperConfig = field(default_factory=MapperConfig)
     out: str = 'results_odometry'
 
     def validate(self) -> OdometryEvalConfig:
@@ -72,7 +76,8 @@ class OdometryEvalConfig:
         self.pipeline.validate()
         try:
             self.odometry.validate()
-        except OdometryConfigError as exc:
+            self.mapper.validate()
+        except ValueError as exc:  # OdometryConfigError, the mapper's
             raise ConfigError(str(exc)) from None
         return self
 
@@ -171,8 +176,10 @@ def _skd_chains(sequence: Scans, config: OdometryEvalConfig, progress: bool) -> 
     wall_ms = {s: [] for s in chains}
     cpu_ms = {s: [] for s in chains}
     failed = dict.fromkeys(chains, 0)
+    maps = {s: _MapRun(Mapper(config.mapper)) for s in chains} if config.loop_closure else {}
     pipeline.run(sequence.scans[0], config.num_keypoints)  # warm-up (weights, allocator): untimed
-    for points in tqdm(sequence.scans, disable=not progress, unit='scan', desc='skd'):
+    for n, points in enumerate(tqdm(sequence.scans, disable=not progress, unit='scan',
+                                    desc='skd')):  # fmt: skip
         found, *pipeline_ms = _timed(pipeline.run, points, config.num_keypoints)
         for solver, chain in chains.items():
             step, *step_ms = _timed(chain.step, found.xyz, found.descriptor, points)
@@ -180,8 +187,18 @@ def _skd_chains(sequence: Scans, config: OdometryEvalConfig, progress: bool) -> 
             failed[solver] += not step.ok
             wall_ms[solver].append(pipeline_ms[0] + step_ms[0])
             cpu_ms[solver].append(pipeline_ms[1] + step_ms[1])
+            if solver in maps:
+                maps[solver].add(n, step.pose, found, wall_ms[solver][-1], cpu_ms[solver][-1])
     icp = ' + ICP' if config.odometry.icp_refine else ''
-    return {
+    rows = {
+        f'skd_registration ({solver}) + loop closure': maps[solver].row(
+            np.array(poses[solver]), sequence.truth, failed[solver],
+            f'skd_registration: {config.pipeline.detector}, K={config.num_keypoints}, '
+            f'{solver}{icp}, keypoint map with loop closure',
+        )
+        for solver in maps
+    }  # fmt: skip
+    return rows | {
         f'skd_registration ({solver})': {
             'label': f'skd_registration: {config.pipeline.detector}, K={config.num_keypoints}, '
             f'{solver}{icp}',
@@ -195,6 +212,46 @@ def _skd_chains(sequence: Scans, config: OdometryEvalConfig, progress: bool) -> 
         }
         for solver in chains
     }
+
+
+class _MapRun:
+    """One chain's keypoint map (``skd_ros.mapping.Mapper``) fed as the scans come."""
+
+    def __init__(self, mapper: Mapper) -> None:
+        self.mapper = mapper
+        self.keyframe_scans: list[int] = []
+        self.keyframe_of_scan: list[int] = []
+        self.wall_ms: list[float] = []
+        self.cpu_ms: list[float] = []
+
+    def add(self, n: int, pose: np.ndarray, found: Any, wall_ms: float, cpu_ms: float) -> None:
+        """Add scan ``n`` (its chain's pose, pipeline output, and time so far) to the map."""
+        update, *map_ms = _timed(
+            self.mapper.add, n, 'sensor', pose, found.xyz, found.score, found.descriptor
+        )
+        if update.keyframe is not None:
+            self.keyframe_scans.append(n)
+        self.keyframe_of_scan.append(len(self.mapper.map) - 1)
+        self.wall_ms.append(wall_ms + map_ms[0])
+        self.cpu_ms.append(cpu_ms + map_ms[1])
+
+    def row(self, odometry: np.ndarray, truth: np.ndarray, failed: int, label: str) -> dict:
+        """Return the method's entry: corrected poses, errors, loop precision and recall."""
+        poses = self.mapper.corrected(odometry, np.array(self.keyframe_of_scan))
+        loops = loop_metrics(self.mapper.loops, truth[self.keyframe_scans],
+                             self.mapper.config.loop.min_gap_keyframes)  # fmt: skip
+        return {
+            'label': label,
+            'poses': poses,
+            'errors': trajectory_errors(poses, truth),
+            'time_per_scan_ms': {
+                'wall': float(np.mean(self.wall_ms)),
+                'cpu': float(np.mean(self.cpu_ms)),
+            },
+            'failed_scans': failed,
+            'keyframes': len(self.mapper.map),
+            'loop_closure': loops,
+        }
 
 
 def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float, float]:

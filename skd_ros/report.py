@@ -230,6 +230,18 @@ def odometry_markdown(results: dict, title: str = 'odometry') -> str:
             f'{e["rpe_m"]:.3f} | {e["rpe_deg"]:.3f} | {drift_text} | {e["final_error_m"]:.3f} | '
             f'{entry["failed_scans"]} | {t["wall"]:.0f} / {t["cpu"]:.0f} |'
         )
+    closed = [e for e in results['methods'].values() if 'loop_closure' in e]
+    if closed:
+        lines += ['', 'Loop closure: a loop is wrong when its transform errs by > 1 m or 5 deg; '
+                  'recall: keyframes with an older keyframe within 5 m that got a right loop.',
+                  '', '| method | keyframes | loops | wrong | precision | recall |',
+                  '|---|---|---|---|---|---|']  # fmt: skip
+        for entry in closed:
+            loop = entry['loop_closure']
+            lines.append(
+                f'| {entry["label"]} | {entry["keyframes"]} | {loop["loops"]} | {loop["wrong"]} | '
+                f'{_maybe(loop["precision"])} | {_maybe(loop["recall"])} |'
+            )
     run = results['run']
     lines += ['', f'Run: {run["elapsed_s"]:.1f} s wall, {run["cpu_s"]:.1f} s CPU (this process),'
               f' load average {run["load_average"]} on {run["cpus"]} CPUs.']  # fmt: skip
@@ -251,6 +263,10 @@ def plot_trajectories(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     _save(fig, path)
+
+
+def _maybe(value: float | None) -> str:
+    return '-' if value is None else f'{value:.3f}'
 
 
 def _reference_label(name: str) -> str:

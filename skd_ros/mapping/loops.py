@@ -219,3 +219,36 @@ def optimise_pose_graph(initial: np.ndarray, edges: list[Edge]) -> np.ndarray:
             option,
         )
     return np.array([node.pose for node in graph.nodes])
+
+
+LOOP_RADIUS_M = 5.0  # a keyframe has a loop to find when an older one lay this close (truth)
+WRONG_M, WRONG_DEG = 1.0, 5.0  # an accepted loop is wrong when it errs by more than these
+
+
+def loop_metrics(loops: list[Loop], truth: np.ndarray, min_gap_keyframes: int) -> dict:
+    """Precision and recall of ``loops`` against the keyframes' true poses ``truth`` (N, 4, 4).
+
+    A loop is right when its transform is within 1 m / 5 deg of the true one; recall counts
+    the keyframes with an older one (``min_gap_keyframes`` back or more) within 5 m that got a
+    right loop.
+    """
+    wrong = 0
+    for loop in loops:
+        true = np.linalg.inv(truth[loop.target]) @ truth[loop.source]
+        error = np.linalg.inv(true) @ loop.transform
+        angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
+        wrong += bool(np.linalg.norm(error[:3, 3]) > WRONG_M or angle > WRONG_DEG)
+    xyz = truth[:, :3, 3]
+    distance = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1)
+    chances = {
+        i for i in range(len(xyz))
+        if (distance[i, : max(i - min_gap_keyframes + 1, 0)] < LOOP_RADIUS_M).any()
+    }  # fmt: skip
+    found = {loop.source for loop in loops}
+    return {
+        'loops': len(loops),
+        'wrong': wrong,
+        'precision': (len(loops) - wrong) / len(loops) if loops else None,
+        'chances': len(chances),
+        'recall': len(found & chances) / len(chances) if chances else None,
+    }

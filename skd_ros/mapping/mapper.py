@@ -124,6 +124,15 @@ class Mapper:
         """T_map_sensor of a scan whose odometry pose is ``odom_pose``."""
         return self.correction @ odom_pose
 
+    def corrected(self, odom_poses: np.ndarray, keyframe_of_scan: np.ndarray) -> np.ndarray:
+        """Every scan's map pose after the last loop, by its keyframe's correction.
+
+        ``odom_poses`` (S, 4, 4): the scans' odometry poses; ``keyframe_of_scan`` (S,): the
+        newest keyframe when each scan came (``len(map) - 1`` after its ``add``).
+        """
+        shift = self.map.poses() @ np.linalg.inv(self.odometry)  # (N, 4, 4) per keyframe
+        return shift[np.asarray(keyframe_of_scan)] @ odom_poses
+
     @property
     def odometry(self) -> np.ndarray:
         """(N, 4, 4) odometry poses of the keyframes (before any loop moved them)."""

@@ -2,14 +2,16 @@
 
     skd_odometry_eval INPUT [--topic T] [--gt-topic T | --poses FILE | --pairs FILE]
         [--max-scans N] [--detector skd] [--num-keypoints 512] [--solvers ransac,kiss_matcher]
-        [--icp-refine] [--no-kiss-icp] [--kiss-deskew] [--out DIR]
+        [--icp-refine] [--loop-closure] [--no-kiss-icp] [--kiss-deskew] [--out DIR]
 
 INPUT: anything skd_replay reads (rosbag2, ROS1 bag, KITTI-style folder, folder of scans).
 Ground truth: the dataset's own poses (KITTI poses.txt), a bag's pose topic (--gt-topic), a
 KITTI-format poses file (--poses) or a pairs file's ``0 j`` rows (--pairs, e.g. kitti00's
 pairs_refined.txt). Writes OUT/<timestamp>/ (results.json, summary.md, trajectory.png,
-config.yaml) with ATE, RPE and KITTI drift per method. KISS-ICP runs with deskewing off unless
---kiss-deskew (which needs per-point times in the input). Bad input: one line on stderr, exit 2.
+config.yaml) with ATE, RPE and KITTI drift per method; with --loop-closure also each chain
+with the keypoint map's loops closed (``skd_ros.mapping``), with loop precision and recall.
+KISS-ICP runs with deskewing off unless --kiss-deskew (which needs per-point times in the
+input). Bad input: one line on stderr, exit 2.
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--solvers', default='ransac,kiss_matcher',
                    help="skd_registration solvers, comma list, or 'none'")  # fmt: skip
     p.add_argument('--icp-refine', action='store_true', help='skd_registration icp_refine')
+    p.add_argument('--loop-closure', action='store_true',
+                   help='also each chain with the keypoint map closing loops')  # fmt: skip
     p.add_argument('--no-kiss-icp', action='store_true', help='do not run KISS-ICP')
     p.add_argument('--kiss-deskew', action='store_true', help='KISS-ICP deskewing (needs times)')
     p.add_argument('--voxel-size', type=float, default=PipelineConfig.voxel_size)
@@ -74,6 +78,7 @@ def config_from_args(args: argparse.Namespace) -> OdometryEvalConfig:
         ),
         odometry=OdometryConfig(ransac=RansacConfig(seed=args.seed), icp_refine=args.icp_refine),
         kiss_icp=None if args.no_kiss_icp else KissIcpConfig(deskew=args.kiss_deskew),
+        loop_closure=args.loop_closure,
         out=args.out,
     ).validate()
 

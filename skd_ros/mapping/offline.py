@@ -1,0 +1,253 @@
+"""``skd_map``'s work without a ROS graph: build a map from a recording, localise one in a map.
+
+Both read anything ``open_dataset`` reads (rosbag2, ROS1 bag, KITTI-style folder), run the
+shipped pipeline on every scan and stream: no scan is kept after its keypoints are found.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+from tqdm import tqdm
+
+from skd_ros.datasets import open_dataset
+from skd_ros.datasets.kitti import read_kitti_poses
+from skd_ros.mapping.keyframes import KeypointMap, MapError
+from skd_ros.mapping.localise import Localiser, LocaliserConfig
+from skd_ros.mapping.mapper import Mapper, MapperConfig
+from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
+from skd_ros.pipeline import Pipeline, PipelineConfig
+from skd_ros.registration import pose_errors
+from skd_ros.replay import machine
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402 (after the backend)
+
+LOCALISED_M, LOCALISED_DEG = 0.3, 1.0  # a scan is localised within these of the truth
+IN_MAP_M = 5.0  # a scan is over the map when a keyframe lies this close (ground truth)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A recording to read: path, cloud topic, ground truth (a poses file or a pose topic)."""
+
+    path: str
+    topic: str | None = None
+    poses_file: str | None = None
+    gt_topic: str | None = None
+    max_scans: int | None = None
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """How ``build_map`` makes a map: the pipeline, the odometry (without poses), the mapper."""
+
+    num_keypoints: int = 512
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    map_frame: str = 'map'
+
+
+def _scans(recording: Recording, progress: bool, desc: str):
+    """Yield (scan, T_world_sensor or None) of ``recording``, its own or the given poses."""
+    options = {'pose_topic': recording.gt_topic} if recording.gt_topic else {}
+    with open_dataset(recording.path, topic=recording.topic, **options) as dataset:
+        poses = dataset.poses
+        if recording.poses_file is not None:
+            poses = read_kitti_poses(recording.poses_file)
+        count = min(len(dataset), recording.max_scans or len(dataset))
+        if poses is not None and len(poses) < count:
+            raise MapError(f'{recording.path}: {len(poses)} poses for {count} scans')
+        for n, scan in enumerate(tqdm(dataset, total=count, disable=not progress, desc=desc)):
+            if n == count:
+                break
+            yield scan, (None if poses is None else np.asarray(poses[n]))
+
+
+def build_map(
+    recording: Recording, config: BuildConfig, use_poses: bool, progress: bool = True
+) -> tuple[Mapper, dict]:
+    """Build a map of ``recording``; return the mapper and a summary.
+
+    ``use_poses``: keyframe poses from the recording's poses (its own, ``poses_file`` or
+    ``gt_topic``), no loop closure; otherwise from the product's odometry, loops closed.
+    """
+    pipeline = Pipeline(config.pipeline)
+    chain = OdometryChain(config.odometry)
+    mapper_config = config.mapper
+    if use_poses:
+        mapper_config = replace(mapper_config, loop_closure=False)
+    info = {
+        'detector': config.pipeline.detector,
+        'num_keypoints': str(config.num_keypoints),
+        'poses': 'given' if use_poses else 'odometry + loop closure',
+        'source': str(recording.path),
+    }
+    mapper = Mapper(mapper_config, config.map_frame, info)
+    started, scans = time.perf_counter(), 0
+    for scan, truth in _scans(recording, progress, 'map'):
+        found = pipeline.run(scan.points, config.num_keypoints)
+        if use_poses:
+            if truth is None or not np.isfinite(truth).all():
+                raise MapError(f'{recording.path}: scan {scans} has no pose; give --poses or '
+                               '--gt-topic, or build from odometry')  # fmt: skip
+            pose = truth
+        else:
+            pose = chain.step(found.xyz, found.descriptor, scan.points).pose
+        mapper.add(scan.stamp_ns, scan.frame_id, pose, found.xyz, found.score, found.descriptor)
+        scans += 1
+    if len(mapper.map) == 0:
+        raise MapError(f'{recording.path}: no scans to build a map from')
+    summary = {
+        'scans': scans,
+        'keyframes': len(mapper.map),
+        'loops': len(mapper.loops),
+        'map_mb': mapper.map.nbytes / 2**20,
+        'seconds': time.perf_counter() - started,
+    }
+    return mapper, summary
+
+
+def describe_map(keypoint_map: KeypointMap) -> str:
+    """Return what ``skd_map info`` prints: frame, keyframes, extent, time span, size."""
+    if len(keypoint_map) == 0:
+        return f'map frame {keypoint_map.map_frame!r}: empty'
+    xyz = keypoint_map.poses()[:, :3, 3]
+    path = float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum())
+    stamps = [k.stamp_ns for k in keypoint_map.keyframes]
+    keypoints = [len(k.xyz) for k in keypoint_map.keyframes]
+    lines = [
+        f'map frame:    {keypoint_map.map_frame}',
+        f'keyframes:    {len(keypoint_map)} (sensor frames: '
+        f'{", ".join(sorted({k.frame_id for k in keypoint_map.keyframes}))})',
+        f'keypoints:    {min(keypoints)}-{max(keypoints)} per keyframe, '
+        f'{keypoint_map.descriptor_dim}-D descriptors',
+        f'extent:       x {xyz[:, 0].min():.1f}..{xyz[:, 0].max():.1f} m, '
+        f'y {xyz[:, 1].min():.1f}..{xyz[:, 1].max():.1f} m, path {path:.0f} m',
+        f'time:         {(max(stamps) - min(stamps)) / 1e9:.1f} s of stamps',
+        f'memory:       {keypoint_map.nbytes / 2**20:.2f} MB '
+        f'({keypoint_map.nbytes / 2**20 / len(keypoint_map) * 100:.1f} MB per 100 keyframes)',
+    ]
+    lines += [f'{key + ":":<14}{value}' for key, value in sorted(keypoint_map.info.items())]
+    return '\n'.join(lines)
+
+
+@dataclass(frozen=True)
+class LocaliseRunConfig:
+    """How ``localise_recording`` runs: pipeline, localiser, and an optional kidnap."""
+
+    num_keypoints: int = 512
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
+    kidnap_at: int | None = None  # after this many scans, jump half the recording ahead
+
+
+def localise_recording(
+    keypoint_map: KeypointMap,
+    recording: Recording,
+    config: LocaliseRunConfig,
+    out: Path,
+    progress: bool = True,
+) -> dict:
+    """Localise every scan of ``recording`` in ``keypoint_map``; write ``out``/results.json.
+
+    With ground truth (in the map's frame) each scan's error is judged; ``kidnap_at`` N feeds
+    scans 0..N-1, then carries the robot half the recording ahead without warning.
+    """
+    scans = list(_scans(recording, progress, 'read'))
+    order = list(range(len(scans)))
+    if config.kidnap_at is not None:
+        if not 0 < config.kidnap_at < len(scans):
+            raise MapError(f'kidnap_at={config.kidnap_at}: must lie within 1..{len(scans) - 1}')
+        jump = config.kidnap_at + len(scans) // 2
+        order = list(range(config.kidnap_at)) + list(range(jump, len(scans)))
+    pipeline = Pipeline(config.pipeline)
+    localiser = Localiser(keypoint_map, config.localiser)
+    positions = keypoint_map.poses()[:, :3, 3]
+    rows = []
+    for step, index in enumerate(tqdm(order, disable=not progress, desc='localise')):
+        scan, truth = scans[index]
+        started = time.perf_counter()
+        found = pipeline.run(scan.points, config.num_keypoints)
+        fix = localiser.localise(found.xyz, found.descriptor)
+        row = {
+            'step': step,
+            'scan': index,
+            'mode': fix.mode,
+            'keyframe': fix.keyframe,
+            'inliers': fix.inliers,
+            'ms': 1000 * (time.perf_counter() - started),
+            'pose': None if fix.pose is None else fix.pose.tolist(),
+        }
+        if truth is not None and np.isfinite(truth).all():
+            row['in_map'] = bool(np.linalg.norm(positions - truth[:3, 3], axis=1).min() < IN_MAP_M)
+            if fix.pose is not None:
+                error = pose_errors(fix.pose, truth)
+                row.update(rte_m=error.rte_m, rre_deg=error.rre_deg)
+            row['localised'] = bool(
+                fix.pose is not None and row['rte_m'] <= LOCALISED_M
+                and row['rre_deg'] <= LOCALISED_DEG
+            )  # fmt: skip
+        rows.append(row)
+    results = _localise_summary(rows, config, recording)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
+    _plot_localisation(keypoint_map, scans, rows, out / 'localisation.png')
+    return results
+
+
+def _localise_summary(rows: list[dict], config: LocaliseRunConfig, recording: Recording) -> dict:
+    judged = [r for r in rows if 'localised' in r]
+    good = [r['step'] for r in judged if r['localised']]
+    summary = {
+        'input': str(recording.path),
+        'scans': len(rows),
+        'fixes': sum(r['mode'] != 'lost' for r in rows),
+        'modes': {m: sum(r['mode'] == m for r in rows) for m in ('tracking', 'global', 'lost')},
+        'ms_per_scan': float(np.median([r['ms'] for r in rows])) if rows else None,
+        'criterion': f'<= {LOCALISED_M} m and <= {LOCALISED_DEG} deg from the ground truth',
+        'machine': machine(),
+    }
+    if judged:
+        summary.update(
+            in_map=sum(r['in_map'] for r in judged),
+            localised=len(good),
+            localised_share=len(good) / len(judged),
+            first_fix=good[0] if good else None,
+        )
+        if config.kidnap_at is not None:
+            after = [s - config.kidnap_at for s in good if s >= config.kidnap_at]
+            summary['kidnap'] = {
+                'at_step': config.kidnap_at,
+                'recovered_after_scans': after[0] if after else None,
+            }
+    summary['per_scan'] = rows
+    return summary
+
+
+def _plot_localisation(keypoint_map: KeypointMap, scans, rows: list[dict], path: Path) -> None:
+    """Top-down: the map's keyframes, the truth, and each fix coloured by its outcome."""
+    fig, ax = plt.subplots(figsize=(6.0, 5.5))
+    kf = keypoint_map.poses()[:, :3, 3]
+    ax.plot(kf[:, 0], kf[:, 1], '.', color='0.7', ms=4, label='map keyframes')
+    truth = np.array([t[:3, 3] for _, t in scans if t is not None])
+    if len(truth):
+        ax.plot(truth[:, 0], truth[:, 1], 'k-', lw=1, alpha=0.5, label='ground truth')
+    for outcome, colour in (('localised', 'tab:green'), ('off', 'tab:red')):
+        xy = np.array([np.array(r['pose'])[:2, 3] for r in rows if r['pose'] is not None
+                       and r.get('localised', True) == (outcome == 'localised')])  # fmt: skip
+        if len(xy):
+            ax.plot(xy[:, 0], xy[:, 1], 'o', ms=3, color=colour, label=f'fix: {outcome}')
+    ax.set(xlabel='x (m)', ylabel='y (m)', title=f'{sum(r["mode"] == "lost" for r in rows)} lost')
+    ax.set_aspect('equal', adjustable='datalim')
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
