@@ -1,6 +1,7 @@
 # skd_registration parameters (defaults). Use: ros2 run skd_ros skd_registration --ros-args
 #   --params-file config/registration.yaml
-# read-only: autostart, icp_refine, qos_reliability, points_qos_reliability, qos_depth, publish_tf.
+# read-only: autostart, icp_refine, qos_reliability, points_qos_reliability, qos_depth, publish_tf,
+# mapping, map_file, map_save_path, map_frame.
 skd_registration:
   ros__parameters:
     autostart: true
@@ -27,6 +28,11 @@ skd_registration:
     icp_refine: false
     icp_max_distance: 1.0       # m
     icp_voxel_size: 0.3         # m
+    # the keypoint map (skd_ros.mapping): build one with loops closed, or localise in a saved one
+    mapping: false              # keyframes + loop closure -> skd/map/pose, skd/map/loops
+    map_file: ''                # a saved map (.mcap): localise every scan in it (no initial guess)
+    map_save_path: ''           # mapping: write the map here on deactivation
+    map_frame: map
     # frames and transport
     odom_frame: odom
     base_frame: ''              # empty: the input (sensor) frame

@@ -10,6 +10,14 @@ ICP refinement (``icp_refine``) needs the raw clouds: the node then also subscri
 and keeps the last few clouds by stamp; a scan whose raw cloud has not arrived is not refined
 (counted as ``icp_skipped``).
 
+The keypoint map (``skd_ros.mapping``): with ``mapping`` the registered scans make keyframes and
+loops are closed as they come; ``skd/map/pose`` and ``skd/map/odometry`` carry the corrected pose
+in ``map_frame``, ``skd/map/loops`` the loop constraints (a MarkerArray for RViz / Foxglove), and
+``map_save_path`` gets the map on deactivation. With ``map_file`` every scan is localised in that
+saved map with no initial guess (tracked after a fix, found again after a kidnap); a map file
+that cannot be read fails the configuration with its reason (the node stays up, unconfigured).
+The diagnostics name ``map_frame`` and the ``pose_source`` of each output.
+
 What each state owns: inactive (``on_configure``): the validated OdometryConfig, the chain and the
 lifecycle publishers; active (``on_activate``): the subscriptions and the worker thread.
 """
@@ -23,15 +31,20 @@ from typing import Any
 import numpy as np
 import rclpy.parameter
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import Pose, PoseStamped, Quaternion, TransformStamped, Vector3
+from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, TransformStamped, Vector3
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
+from visualization_msgs.msg import Marker, MarkerArray
 
 from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.datasets._geometry import matrix_to_quat
+from skd_ros.mapping.keyframes import MapError
+from skd_ros.mapping.localise import Localiser
+from skd_ros.mapping.map_file import load_map, save_map
+from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nodes.common import (
     ScanNode,
     ScanStats,
@@ -82,6 +95,12 @@ ODOMETRY_PARAMETERS = {
     'icp_voxel_size': 'voxel size for the raw clouds before ICP, metres',
 }
 READ_ONLY = {'icp_refine'}
+MAP_PARAMETERS = {
+    'mapping': (False, 'keep keyframes in a keypoint map and close loops (skd_ros.mapping)'),
+    'map_file': ('', 'localise every scan in this saved map (.mcap), with no initial guess'),
+    'map_save_path': ('', 'mapping: write the map here (.mcap) on deactivation'),
+    'map_frame': ('map', 'frame of skd/map/pose, skd/map/odometry and the map'),
+}
 
 
 class RegistrationNode(ScanNode):
@@ -95,6 +114,8 @@ class RegistrationNode(ScanNode):
         self._raw_lock = threading.Lock()
         self._stats = ScanStats(COUNTERS)
         self._tf_message = None  # tf2_msgs.msg.TFMessage when importable
+        self._mapper: Mapper | None = None
+        self._localiser: Localiser | None = None
         super().__init__(node_name, **kwargs)
         self._declare_parameters()
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -126,6 +147,10 @@ class RegistrationNode(ScanNode):
             read_only = name.endswith('qos_reliability')
             self.declare_parameter(
                 name, value, ParameterDescriptor(description=description, read_only=read_only)
+            )
+        for name, (value, description) in MAP_PARAMETERS.items():
+            self.declare_parameter(
+                name, value, ParameterDescriptor(description=description, read_only=True)
             )
         for name, value, description in (
             ('qos_depth', 5, 'input and output QoS history depth'),
@@ -170,7 +195,9 @@ class RegistrationNode(ScanNode):
                 check_reliability(name, self.get_parameter(name).value)
             config = self._config_from({})
             self._chain = OdometryChain(config)
-        except ValueError as exc:  # OdometryConfigError and bad QoS names
+            self._configure_map(config)
+        except ValueError as exc:  # OdometryConfigError, bad QoS names, MapError
+            self._chain = self._mapper = self._localiser = None
             self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
         self._config = config
@@ -181,10 +208,38 @@ class RegistrationNode(ScanNode):
             'relative': self.create_lifecycle_publisher(PoseStamped, 'skd/relative_pose', qos),
             'diagnostics': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', 10),
         }
+        if self._mapper is not None or self._localiser is not None:
+            self._outputs['map_pose'] = self.create_lifecycle_publisher(
+                PoseStamped, 'skd/map/pose', qos
+            )
+            self._outputs['map_odometry'] = self.create_lifecycle_publisher(
+                Odometry, 'skd/map/odometry', qos
+            )
+        if self._mapper is not None:
+            self._outputs['loops'] = self.create_lifecycle_publisher(
+                MarkerArray, 'skd/map/loops', output_qos(1)
+            )
         if self.get_parameter('publish_tf').value:
             self._create_tf_publisher()
         self.get_logger().info(f'configured: {config}')
         return TransitionCallbackReturn.SUCCESS
+
+    def _configure_map(self, config: OdometryConfig) -> None:
+        """Start a keypoint map (``mapping``) or load one to localise in (``map_file``)."""
+        mapping = self.get_parameter('mapping').value
+        map_file = self.get_parameter('map_file').value
+        if mapping and map_file:
+            raise MapError('mapping and map_file exclude each other: build a map or localise')
+        frame = self.get_parameter('map_frame').value
+        if mapping:
+            self._mapper = Mapper(MapperConfig(ransac=config.ransac), frame)
+        elif map_file:
+            keypoint_map = load_map(map_file)
+            self._localiser = Localiser(keypoint_map)
+            self.get_logger().info(
+                f'localising in {map_file}: {len(keypoint_map)} keyframes in frame '
+                f'{keypoint_map.map_frame!r}'
+            )
 
     def _create_tf_publisher(self) -> None:
         try:
@@ -217,9 +272,24 @@ class RegistrationNode(ScanNode):
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Stop listening and wait for the scan in progress."""
+        """Stop listening, wait for the scan in progress, save the map (``map_save_path``)."""
         self._release_active()
+        self._save_map()
         return super().on_deactivate(state)
+
+    def _save_map(self) -> None:
+        path = self.get_parameter('map_save_path').value
+        if self._mapper is None or not path or len(self._mapper.map) == 0:
+            return
+        try:
+            save_map(self._mapper.map, path)
+        except (MapError, OSError) as exc:
+            self.get_logger().error(f'map not saved to {path}: {exc}')
+            return
+        self.get_logger().info(
+            f'map saved to {path}: {len(self._mapper.map)} keyframes, '
+            f'{len(self._mapper.loops)} loops'
+        )
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Forget the pose chain and free the publishers."""
@@ -237,6 +307,7 @@ class RegistrationNode(ScanNode):
     def _release_configured(self) -> None:
         self._destroy_outputs()
         self._chain = self._config = self._tf_message = None
+        self._mapper = self._localiser = None
 
     # ----------------------------------------------------------------- scans
     def _on_points(self, msg: PointCloud2) -> None:
@@ -251,7 +322,7 @@ class RegistrationNode(ScanNode):
         msg, received_ms = item
         try:
             try:
-                keypoints, _, descriptor = descriptors_from_cloud(msg)
+                keypoints, score, descriptor = descriptors_from_cloud(msg)
             except CloudFormatError as exc:
                 self._stats.count('malformed')
                 self.get_logger().warning(
@@ -260,12 +331,48 @@ class RegistrationNode(ScanNode):
                 )
                 return
             step = self._chain.step(keypoints, descriptor, self._raw_cloud(msg))
-            self._publish(msg.header, step, monotonic_ms() - received_ms)
+            map_pose, source = self._place(msg.header, step, keypoints, score, descriptor)
+            self._publish(msg.header, step, monotonic_ms() - received_ms, map_pose, source)
         except Exception as exc:  # noqa: BLE001 - the worker must survive any one scan
             self._stats.count('errors')
             self.get_logger().error(
                 f'scan skipped: {type(exc).__name__}: {exc}', throttle_duration_sec=WARN_THROTTLE_S
             )
+
+    def _place(self, header: Header, step: Step, keypoints, score, descriptor):
+        """Return the scan's map pose and its source: the mapper's, the localiser's, or none."""
+        if self._localiser is not None:
+            fix = self._localiser.localise(keypoints, descriptor)
+            return fix.pose, f'map ({fix.mode})'
+        if self._mapper is None:
+            return None, 'odometry'
+        if step.ok:  # a predicted pose never makes a keyframe
+            stamp = header.stamp.sec * 10**9 + header.stamp.nanosec
+            update = self._mapper.add(stamp, header.frame_id, step.pose, keypoints, score,
+                                      descriptor)  # fmt: skip
+            if update.loop is not None:
+                self._publish_loops(header)
+                self.get_logger().info(
+                    f'loop closed: keyframe {update.loop.source} -> {update.loop.target} '
+                    f'({update.loop.inliers} inliers); {len(self._mapper.loops)} loops'
+                )
+        return self._mapper.map_pose(step.pose), 'odometry + loop closure'
+
+    def _publish_loops(self, header: Header) -> None:
+        """All loops as one LINE_LIST marker between keyframe positions, in map_frame."""
+        positions = self._mapper.map.poses()[:, :3, 3]
+        marker = Marker(
+            header=Header(stamp=header.stamp, frame_id=self.get_parameter('map_frame').value),
+            ns='skd_loops', id=0, type=Marker.LINE_LIST, action=Marker.ADD,
+        )  # fmt: skip
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = 0.1
+        marker.color.g = marker.color.a = 1.0
+        for loop in self._mapper.loops:
+            for index in (loop.source, loop.target):
+                x, y, z = (float(v) for v in positions[index])
+                marker.points.append(Point(x=x, y=y, z=z))
+        self._outputs['loops'].publish(MarkerArray(markers=[marker]))
 
     def _raw_cloud(self, msg: PointCloud2) -> np.ndarray | None:
         """Return the raw (N, 3) points with the stamp of ``msg`` when ICP wants them."""
@@ -278,7 +385,14 @@ class RegistrationNode(ScanNode):
             return None
         return xyz(raw, skip_nonfinite=True)
 
-    def _publish(self, header: Header, step: Step, latency_ms: float) -> None:
+    def _publish(
+        self,
+        header: Header,
+        step: Step,
+        latency_ms: float,
+        map_pose: np.ndarray | None = None,
+        source: str = 'odometry',
+    ) -> None:
         odom_frame = self.get_parameter('odom_frame').value
         child = self.get_parameter('base_frame').value or header.frame_id
         stamp = header.stamp
@@ -301,17 +415,36 @@ class RegistrationNode(ScanNode):
             transform.transform.translation = Vector3(x=position.x, y=position.y, z=position.z)
             transform.transform.rotation = pose.orientation
             self._outputs['tf'].publish(self._tf_message(transforms=[transform]))
+        if map_pose is not None and 'map_pose' in self._outputs:
+            self._publish_map_pose(stamp, child, map_pose)
         self._stats.count('registered' if step.ok else 'failed')
         self._stats.latency(latency_ms)
         if not step.ok:
             self.get_logger().warning(
                 f'registration failed: {step.status}', throttle_duration_sec=WARN_THROTTLE_S
             )
-        self._publish_diagnostics(stamp, step, latency_ms)
+        self._publish_diagnostics(stamp, step, latency_ms, source)
 
-    def _publish_diagnostics(self, stamp: Any, step: Step, latency_ms: float) -> None:
+    def _publish_map_pose(self, stamp: Any, child: str, transform: np.ndarray) -> None:
+        frame = self.get_parameter('map_frame').value
+        pose = _pose(transform)
+        self._outputs['map_pose'].publish(
+            PoseStamped(header=Header(stamp=stamp, frame_id=frame), pose=pose)
+        )
+        odometry = Odometry(header=Header(stamp=stamp, frame_id=frame), child_frame_id=child)
+        odometry.pose.pose = pose
+        self._outputs['map_odometry'].publish(odometry)
+
+    def _publish_diagnostics(
+        self, stamp: Any, step: Step, latency_ms: float, source: str = 'odometry'
+    ) -> None:
         counts, median = self._stats.snapshot()
         values: dict[str, Any] = {'status': step.status, 'latency_ms': f'{latency_ms:.1f}'}
+        values['pose_source'] = source
+        if self._mapper is not None or self._localiser is not None:
+            values['map_frame'] = self.get_parameter('map_frame').value
+        if self._mapper is not None:
+            values.update(keyframes=len(self._mapper.map), loops=len(self._mapper.loops))
         if step.result is not None:
             values.update(
                 inliers=step.result.num_inliers,

@@ -1,0 +1,127 @@
+"""skd_registration's keypoint map over real DDS: build and save one, restart on it, relocalise.
+
+Descriptor clouds of two simulated walks through one world (a handheld VLP-16 on a construction
+site) come from the shipped pipeline in this process; the nodes are real processes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skd_ros.mapping.map_file import load_map
+from skd_ros.nodes.messages import descriptors_cloud
+from skd_ros.pipeline import Pipeline
+from skd_ros.registration import pose_errors
+from skd_ros.sim import Sequence, SequenceConfig
+
+START_TIMEOUT_S = 120.0
+SCAN_TIMEOUT_S = 60.0
+WORLD = dict(sensor='vlp16', world='construction', rig='handheld', world_seed=27101,
+             rate_hz=1.0, pose_frame='world')  # fmt: skip
+
+
+def _ros():
+    pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is needed for the node test')
+    import ros_helpers
+
+    return ros_helpers
+
+
+def _walk(seed: int, scans: int) -> list[tuple[tuple, np.ndarray, np.ndarray]]:
+    """(descriptor-cloud parts, true world pose) of every scan of a simulated walk."""
+    sequence, pipeline = Sequence(SequenceConfig(seed=seed, n_scans=scans, **WORLD)), Pipeline()
+    out = []
+    for frame in sequence:
+        found = pipeline.run(frame.scan.xyz)
+        out.append(((found.xyz, found.score, found.descriptor), frame.pose))
+    return out
+
+
+def _feed(ros, tester, publisher, inbox, scans, first_sec: int) -> dict:
+    """Publish each scan's descriptor cloud; return stamp -> the skd/map/pose answering it."""
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import Header
+
+    answers = {}
+    for k, (parts, _) in enumerate(scans):
+        stamp = (first_sec + k, 0)
+        msg = descriptors_cloud(Header(stamp=Time(sec=stamp[0]), frame_id='lidar'), *parts)
+
+        def answered(_=None, stamp=stamp):
+            return next((m for m in inbox if ros.stamp_of(m) == stamp), None)
+
+        if k == 0:  # the first message of a fresh graph may go before discovery: resend
+            got = tester.publish_until(lambda msg=msg: publisher.publish(msg), answered,
+                                       SCAN_TIMEOUT_S)  # fmt: skip
+        else:
+            publisher.publish(msg)
+            got = tester.spin_until(answered, SCAN_TIMEOUT_S)
+        answers[stamp] = got
+    return answers
+
+
+def _matrix(pose) -> np.ndarray:
+    from skd_ros.datasets._geometry import matrix_from_pose_msg
+
+    return matrix_from_pose_msg(pose)
+
+
+def _in_map(saved, first, truth: np.ndarray) -> np.ndarray:
+    """Where the map puts a scan with world pose ``truth``: by its nearest keyframe.
+
+    The map's poses come from odometry (drifted a little, and in the first scan's frame), so a
+    right fix agrees with the map locally: T_map_kf @ T_kf_scan, with T_kf_scan from the truth.
+    """
+    scans = [int(k.stamp_ns // 10**9) - 100 for k in saved.keyframes]  # stamps of _feed
+    world = np.array([first[i][1] for i in scans])
+    nearest = int(np.argmin(np.linalg.norm(world[:, :3, 3] - truth[:3, 3], axis=1)))
+    return saved.keyframes[nearest].pose @ np.linalg.inv(world[nearest]) @ truth
+
+
+def test_a_saved_map_relocalises_a_restarted_node_and_a_bad_one_is_refused(tmp_path):
+    ros = _ros()
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import PointCloud2
+
+    first, second = _walk(seed=21, scans=36), _walk(seed=22, scans=12)
+    map_path = tmp_path / 'walk.mcap'
+    tester = ros.RosTester(ros.random_domain(), 'map_tester')
+    try:
+        publisher = tester.node.create_publisher(PointCloud2, '/skd/descriptors', 10)
+        poses = tester.inbox(PoseStamped, '/skd/map/pose')
+        mapping = ['-p', 'mapping:=true', '-p', f'map_save_path:={map_path}', '-p',
+                   'publish_tf:=false']  # fmt: skip
+        with ros.node_process('skd_registration', mapping, 'map_build'):
+            lifecycle = ros.LifecycleClient(tester, 'skd_registration')
+            assert lifecycle.wait_for('active', START_TIMEOUT_S), ros.read_log('map_build')
+            built = _feed(ros, tester, publisher, poses, first, 100)
+            assert all(built.values()), ros.read_log('map_build')
+            assert {m.header.frame_id for m in built.values()} == {'map'}
+            assert lifecycle.change('deactivate'), ros.read_log('map_build')
+        saved = load_map(map_path)
+        assert len(saved) >= 10 and 'map saved to' in ros.read_log('map_build')
+
+        poses.clear()
+        with ros.node_process('skd_registration', ['-p', f'map_file:={map_path}'], 'map_use'):
+            lifecycle = ros.LifecycleClient(tester, 'skd_registration')
+            assert lifecycle.wait_for('active', START_TIMEOUT_S), ros.read_log('map_use')
+            fixes = _feed(ros, tester, publisher, poses, second, 300)
+        errors = [
+            pose_errors(_matrix(fixes[(300 + k, 0)].pose), _in_map(saved, first, truth))
+            for k, (_, truth) in enumerate(second)
+            if fixes[(300 + k, 0)] is not None
+        ]
+        good = [e.rte_m < 0.5 and e.rre_deg < 2.0 for e in errors]
+        assert len(errors) >= 10 and np.mean(good) >= 0.8, errors
+        assert 'localising in' in ros.read_log('map_use')
+
+        broken = tmp_path / 'broken.mcap'
+        broken.write_bytes(map_path.read_bytes()[:200])
+        with ros.node_process('skd_registration', ['-p', f'map_file:={broken}'], 'map_bad'):
+            lifecycle = ros.LifecycleClient(tester, 'skd_registration')
+            assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S)
+            assert tester.spin_until(lambda: 'broken.mcap' in ros.read_log('map_bad'), 30.0)
+            assert lifecycle.state() == 'unconfigured'  # still up, answering
+    finally:
+        tester.close()
