@@ -44,6 +44,7 @@ class PairResult:
     wall_ms: float
     cpu_ms: float
     stages_ms: dict[str, float]
+    inliers: int = 0  # its final correspondences
 
 
 def kiss_matcher_pair(
@@ -76,6 +77,7 @@ def kiss_matcher_pair(
         wall_ms,
         cpu_ms,
         {name: seconds * 1e3 for name, seconds in stages.items()},
+        int(matcher.get_num_final_inliers()),
     )
 
 

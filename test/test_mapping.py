@@ -182,3 +182,36 @@ def test_a_second_pass_localises_in_the_first_ones_map_and_recovers_from_a_kidna
     assert all(good[21:25])  # found again within one scan of the kidnap
     with pytest.raises(MapError, match='empty map'):
         Localiser(KeypointMap())
+
+
+def test_skd_map_builds_prints_and_localises_a_recording(tmp_path, capsys):
+    import json
+
+    from skd_ros.tools import map as skd_map
+    from skd_ros.tools import simulate
+
+    drive = tmp_path / 'drive'
+    assert simulate.main(['--out', str(drive), '--scans', '14', '--seed', '11', '--laps', '1',
+                          '--sensor', 'vlp16', '--world', 'construction', '--rig', 'handheld',
+                          '--world-seed', '27101', '--rate-hz', '1', '--pose-frame', 'world',
+                          ]) == 0  # fmt: skip
+    map_path = tmp_path / 'drive.mcap'
+    assert skd_map.main(['build', str(drive), '--use-poses', '--out', str(map_path),
+                         '--no-progress']) == 0  # fmt: skip
+    assert skd_map.main(['info', str(map_path)]) == 0
+    printed = capsys.readouterr().out
+    assert 'keyframes:' in printed and 'MB per 100 keyframes' in printed
+    out = tmp_path / 'localised'
+    assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(out),
+                         '--kidnap-at', '4', '--kiss-matcher', str(drive),
+                         '--no-progress']) == 0  # fmt: skip
+    results = json.loads((out / 'results.json').read_text())
+    assert results['scans'] == 4 + 14 - (4 + 7) and results['first_fix'] == 0
+    assert results['localised'] == results['scans']  # its own map, truth in its frame
+    assert results['kidnap']['recovered_after_scans'] == 0 and (out / 'localisation.png').is_file()
+    assert {'rte_m', 'rre_deg', 'mode', 'localised'} <= set(results['per_scan'][0])
+    assert results['kiss_matcher']['candidates'] == 3
+    assert 0 <= results['kiss_matcher']['localised'] <= results['scans']
+    (tmp_path / 'bad.mcap').write_text('no map')
+    assert skd_map.main(['info', str(tmp_path / 'bad.mcap')]) == 2
+    assert 'skd_map: error: ' in capsys.readouterr().err

@@ -146,6 +146,18 @@ class LocaliseRunConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     kidnap_at: int | None = None  # after this many scans, jump half the recording ahead
+    kiss_candidates: int = 3  # keyframes KISS-Matcher registers each scan against (its row)
+
+
+def keyframe_clouds(keypoint_map: KeypointMap, source: Recording) -> dict[int, np.ndarray]:
+    """Return the raw clouds of the map's keyframes by stamp, from the recording that built it."""
+    stamps = {k.stamp_ns for k in keypoint_map.keyframes}
+    clouds = {s.stamp_ns: np.asarray(s.points[:, :3], np.float32)
+              for s, _ in _scans(source, False, 'map clouds') if s.stamp_ns in stamps}  # fmt: skip
+    if len(clouds) < len(stamps):
+        raise MapError(f'{source.path}: holds {len(clouds)} of the map\'s {len(stamps)} '
+                       'keyframe scans (by stamp): not the recording that built it')  # fmt: skip
+    return clouds
 
 
 def localise_recording(
@@ -154,11 +166,16 @@ def localise_recording(
     config: LocaliseRunConfig,
     out: Path,
     progress: bool = True,
+    kiss_clouds: dict[int, np.ndarray] | None = None,
 ) -> dict:
     """Localise every scan of ``recording`` in ``keypoint_map``; write ``out``/results.json.
 
     With ground truth (in the map's frame) each scan's error is judged; ``kidnap_at`` N feeds
     scans 0..N-1, then carries the robot half the recording ahead without warning.
+    ``kiss_clouds`` (``keyframe_clouds``): also KISS-Matcher's row, each scan's raw cloud
+    registered against the raw clouds of the ``kiss_candidates`` keyframes our place
+    recognition ranks first (every scan searched globally: it has no tracking), the fix the
+    valid one with the most final inliers.
     """
     scans = list(_scans(recording, progress, 'read'))
     order = list(range(len(scans)))
@@ -194,12 +211,43 @@ def localise_recording(
                 fix.pose is not None and row['rte_m'] <= LOCALISED_M
                 and row['rre_deg'] <= LOCALISED_DEG
             )  # fmt: skip
+        if kiss_clouds is not None:
+            row['kiss_matcher'] = _kiss_fix(localiser, keypoint_map, kiss_clouds, scan.points,
+                                            found, truth, config.kiss_candidates)  # fmt: skip
         rows.append(row)
     results = _localise_summary(rows, config, recording)
+    if kiss_clouds is not None:
+        judged = [r['kiss_matcher'] for r in rows if 'localised' in r['kiss_matcher']]
+        results['kiss_matcher'] = {
+            'localised': sum(k['localised'] for k in judged),
+            'localised_share': sum(k['localised'] for k in judged) / max(len(judged), 1),
+            'ms_per_scan': float(np.median([r['kiss_matcher']['ms'] for r in rows])),
+            'candidates': config.kiss_candidates,
+        }
     out.mkdir(parents=True, exist_ok=True)
     (out / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
     _plot_localisation(keypoint_map, scans, rows, out / 'localisation.png')
     return results
+
+
+def _kiss_fix(localiser, keypoint_map, clouds, points, found, truth, candidates: int) -> dict:
+    """KISS-Matcher's answer for one scan (see ``localise_recording``)."""
+    from skd_ros.kiss import kiss_matcher_pair
+
+    started = time.perf_counter()
+    vector = localiser.place.describe(found.xyz, found.descriptor)
+    best, best_inliers = None, -1
+    for index, _ in localiser.place.query(vector, candidates):
+        keyframe = keypoint_map.keyframes[index]
+        pair = kiss_matcher_pair(clouds[keyframe.stamp_ns], np.asarray(points[:, :3]))
+        if pair.valid and pair.inliers > best_inliers:
+            best, best_inliers = keyframe.pose @ pair.transform, pair.inliers
+    row = {'ms': 1000 * (time.perf_counter() - started), 'found': best is not None}
+    if truth is not None and np.isfinite(truth).all():
+        error = None if best is None else pose_errors(best, truth)
+        row['localised'] = bool(error is not None and error.rte_m <= LOCALISED_M
+                                and error.rre_deg <= LOCALISED_DEG)  # fmt: skip
+    return row
 
 
 def _localise_summary(rows: list[dict], config: LocaliseRunConfig, recording: Recording) -> dict:

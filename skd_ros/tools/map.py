@@ -3,6 +3,7 @@
     skd_map build INPUT --out MAP.mcap [--poses FILE | --gt-topic TOPIC] [--topic T]
     skd_map info MAP.mcap
     skd_map localise MAP.mcap INPUT --out DIR [--poses FILE | --gt-topic TOPIC] [--kidnap-at N]
+        [--kiss-matcher MAP_INPUT]
 
 INPUT: a rosbag2 folder or file, a ROS1 bag or a KITTI-style folder. build: keyframe poses from
 --poses / --gt-topic (or the folder's own poses.txt with --use-poses); without them from the
@@ -31,6 +32,7 @@ from skd_ros.mapping.offline import (
     Recording,
     build_map,
     describe_map,
+    keyframe_clouds,
     localise_recording,
 )
 from skd_ros.pipeline import ConfigError, PipelineConfig
@@ -75,6 +77,10 @@ def parser() -> argparse.ArgumentParser:
     _add_input(localise)
     localise.add_argument('--out', required=True, help='folder for results.json and the plot')
     localise.add_argument('--kidnap-at', type=int, help='after N scans, jump half the input on')
+    localise.add_argument(
+        '--kiss-matcher', metavar='MAP_INPUT',
+        help="also KISS-Matcher's row: raw keyframe clouds from the recording that built MAP",
+    )  # fmt: skip
     return p
 
 
@@ -103,8 +109,12 @@ def _run(args: argparse.Namespace) -> int:
               f'{summary["loops"]} loops, {summary["seconds"]:.0f} s; wrote {path}')  # fmt: skip
         return 0
     config = LocaliseRunConfig(args.num_keypoints, pipeline, kidnap_at=args.kidnap_at)
+    keypoint_map = load_map(args.map)
+    clouds = None
+    if args.kiss_matcher:
+        clouds = keyframe_clouds(keypoint_map, Recording(args.kiss_matcher, args.topic))
     results = localise_recording(
-        load_map(args.map), _recording(args), config, Path(args.out), not args.no_progress
+        keypoint_map, _recording(args), config, Path(args.out), not args.no_progress, clouds
     )
     shown = {k: v for k, v in results.items() if k not in ('per_scan', 'machine')}
     print(json.dumps(shown, indent=1))
