@@ -215,3 +215,18 @@ def test_skd_map_builds_prints_and_localises_a_recording(tmp_path, capsys):
     (tmp_path / 'bad.mcap').write_text('no map')
     assert skd_map.main(['info', str(tmp_path / 'bad.mcap')]) == 2
     assert 'skd_map: error: ' in capsys.readouterr().err
+
+
+def test_the_map_stops_growing_at_max_keyframes():
+    mapper = Mapper(MapperConfig(max_keyframes=3, loop_closure=False))
+    rng = np.random.default_rng(0)
+    for i in range(6):
+        pose = np.eye(4)
+        pose[0, 3] = 5.0 * i  # a keyframe's distance apart each time
+        update = mapper.add(i, 'lidar', pose, rng.normal(size=(20, 3)), np.ones(20),
+                            rng.normal(size=(20, 32)))  # fmt: skip
+        assert (update.keyframe is not None) == (i < 3)
+    assert len(mapper.map) == 3
+    np.testing.assert_allclose(mapper.map_pose(pose), pose)  # later scans still map
+    with pytest.raises(ValueError, match='max_keyframes'):
+        MapperConfig(max_keyframes=0).validate()

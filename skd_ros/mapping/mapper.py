@@ -2,8 +2,10 @@
 
 Feed every scan's odometry pose (T_odom_sensor) and pipeline output to ``Mapper.add``. A scan
 becomes a keyframe once it is ``keyframe_distance_m`` or ``keyframe_angle_deg`` from the last
-one; each keyframe is checked for a loop (``skd_ros.mapping.loops``: verified, and no farther
-from the keyframe's estimate than the odometry's drift since the last loop allows); a loop
+one (up to ``max_keyframes``, the memory bound: then the map stops growing and later scans
+are only mapped by the correction); each keyframe is checked for a loop
+(``skd_ros.mapping.loops``: verified, and no farther from the keyframe's estimate than the
+odometry's drift since the last loop allows); a loop
 re-optimises the pose graph, which moves every keyframe and the correction T_map_odom that
 maps any later odometry pose into the map. ``skd_map build`` and ``skd_registration``'s map
 both run this.
@@ -35,6 +37,7 @@ class MapperConfig:
 
     keyframe_distance_m: float = 2.0
     keyframe_angle_deg: float = 15.0
+    max_keyframes: int = 4000  # the memory bound: ~7 MB per 100 keyframes of 512 keypoints
     loop_closure: bool = True
     loop: LoopConfig = field(default_factory=LoopConfig)
     place: PlaceConfig = field(default_factory=PlaceConfig)
@@ -44,6 +47,8 @@ class MapperConfig:
         """Raise ``ValueError`` naming the first bad field."""
         if self.keyframe_distance_m < 0 or self.keyframe_angle_deg < 0:
             raise ValueError('MapperConfig: keyframe_distance_m and keyframe_angle_deg >= 0')
+        if self.max_keyframes < 1:
+            raise ValueError(f'MapperConfig.max_keyframes={self.max_keyframes}: must be >= 1')
         self.loop.validate()
         self.place.validate()
         self.ransac.validate()
@@ -87,9 +92,10 @@ class Mapper:
     ) -> MapUpdate:
         """Take one scan; return what it changed (see ``MapUpdate``)."""
         c = self.config
-        if self._odometry and not moved_beyond(
+        full = len(self.map) >= c.max_keyframes  # the map stops growing; poses still map
+        if full or (self._odometry and not moved_beyond(
             self._odometry[-1], odom_pose, c.keyframe_distance_m, c.keyframe_angle_deg
-        ):
+        )):  # fmt: skip
             return MapUpdate(None, None, self.correction)
         keyframe = Keyframe(stamp_ns, frame_id, self.correction @ odom_pose, xyz, score,
                             descriptor)  # fmt: skip
