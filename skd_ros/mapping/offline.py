@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402 (after the backend)
 
 LOCALISED_M, LOCALISED_DEG = 0.3, 1.0  # a scan is localised within these of the truth
 IN_MAP_M = 5.0  # a scan is over the map when a keyframe lies this close (ground truth)
+PLACE_RECALL_AT = (1, 5)  # place recognition: is a keyframe within IN_MAP_M among the top k?
 
 
 @dataclass(frozen=True)
@@ -170,7 +171,9 @@ def localise_recording(
 ) -> dict:
     """Localise every scan of ``recording`` in ``keypoint_map``; write ``out``/results.json.
 
-    With ground truth (in the map's frame) each scan's error is judged; ``kidnap_at`` N feeds
+    With ground truth (in the map's frame) each scan's error is judged, and place recognition's
+    recall@1 / @5 (a keyframe within 5 m among its first candidates, over the scans that have
+    one) is measured; ``kidnap_at`` N feeds
     scans 0..N-1, then carries the robot half the recording ahead without warning.
     ``kiss_clouds`` (``keyframe_clouds``): also KISS-Matcher's row, each scan's raw cloud
     registered against the raw clouds of the ``kiss_candidates`` keyframes our place
@@ -204,6 +207,12 @@ def localise_recording(
         }
         if truth is not None and np.isfinite(truth).all():
             row['in_map'] = bool(np.linalg.norm(positions - truth[:3, 3], axis=1).min() < IN_MAP_M)
+            ranked = localiser.place.query(
+                localiser.place.describe(found.xyz, found.descriptor), PLACE_RECALL_AT[-1]
+            )
+            row['place_m'] = [
+                float(np.linalg.norm(positions[i] - truth[:3, 3])) for i, _ in ranked
+            ]
             if fix.pose is not None:
                 error = pose_errors(fix.pose, truth)
                 row.update(rte_m=error.rte_m, rre_deg=error.rre_deg)
@@ -263,11 +272,18 @@ def _localise_summary(rows: list[dict], config: LocaliseRunConfig, recording: Re
         'machine': machine(),
     }
     if judged:
+        over = [r for r in judged if r['in_map']]
         summary.update(
-            in_map=sum(r['in_map'] for r in judged),
+            in_map=len(over),
             localised=len(good),
             localised_share=len(good) / len(judged),
+            localised_in_map=sum(r['localised'] for r in over),
             first_fix=good[0] if good else None,
+            place_recall={
+                f'@{k}': sum(min(r['place_m'][:k], default=np.inf) < IN_MAP_M for r in over)
+                / max(len(over), 1)
+                for k in PLACE_RECALL_AT
+            },
         )
         if config.kidnap_at is not None:
             after = [s - config.kidnap_at for s in good if s >= config.kidnap_at]
