@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from skd_ros.datasets import read_pairs
 from skd_ros.datasets.kitti import read_bin
+from skd_ros.formatting import number
 from skd_ros.metrics import (
     MATCHING_THRESHOLDS_M,
     accepted_table,
@@ -428,8 +429,8 @@ def format_table(results: dict) -> str:
                 f'| {method} | {k} | {r["matching_score_1m"]:.3f} | '
                 f'{r["repeatability_0.5m"]:.3f} | {reg["successes"]}/{reg["pairs"]} | '
                 f'{_pm(reg["rte_m"], 3)} | {_pm(reg["rre_deg"], 2)} '
-                f'({_pm(reg["rre_euler_deg"], 2)}) | {_num(reg["iterations_mean"], 0)} | '
-                f'{_num(reg["inlier_ratio_mean"], 3)} | {t["detect"]:.0f} | '
+                f'({_pm(reg["rre_euler_deg"], 2)}) | {number(reg["iterations_mean"], 0)} | '
+                f'{number(reg["inlier_ratio_mean"], 3)} | {t["detect"]:.0f} | '
                 f'{t["describe"]:.0f} | {t["ransac"]:.0f} |'
             )
     return '\n'.join(lines)
@@ -531,10 +532,6 @@ def _pm(stats: dict, digits: int) -> str:
         return '-'
     std = '-' if stats['std'] is None else f'{stats["std"]:.{digits}f}'
     return f'{stats["mean"]:.{digits}f} +- {std}'
-
-
-def _num(value: float | None, digits: int) -> str:
-    return '-' if value is None else f'{value:.{digits}f}'
 
 
 def _jsonable(value):

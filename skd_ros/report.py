@@ -19,6 +19,8 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
+from skd_ros.formatting import number, percent
+
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402 (after the backend choice)
 
@@ -49,7 +51,7 @@ def registration_rows(results: dict) -> list[str]:
                 f'| ours: {results.get("dataset", "input")} | {_label(method)} | {k} | '
                 f'{_pm(reg["rte_m"], 3)} | {_pm(reg["rre_deg"], 3)} | '
                 f'{100 * reg["success_rate"]:.2f} % ({reg["successes"]}/{reg["pairs"]}) | '
-                f'{_num(reg["iterations_mean"], 0)} | {_pct(reg["inlier_ratio_mean"])} |'
+                f'{number(reg["iterations_mean"], 0)} | {percent(reg["inlier_ratio_mean"])} |'
             )
     for name, entry in results.get('references', {}).items():
         reg = entry['registration']
@@ -240,7 +242,7 @@ def odometry_markdown(results: dict, title: str = 'odometry') -> str:
             loop = entry['loop_closure']
             lines.append(
                 f'| {entry["label"]} | {entry["keyframes"]} | {loop["loops"]} | {loop["wrong"]} | '
-                f'{_maybe(loop["precision"])} | {_maybe(loop["recall"])} |'
+                f'{number(loop["precision"], 3)} | {number(loop["recall"], 3)} |'
             )
     run = results['run']
     lines += ['', f'Run: {run["elapsed_s"]:.1f} s wall, {run["cpu_s"]:.1f} s CPU (this process),'
@@ -265,10 +267,6 @@ def plot_trajectories(
     _save(fig, path)
 
 
-def _maybe(value: float | None) -> str:
-    return '-' if value is None else f'{value:.3f}'
-
-
 def _reference_label(name: str) -> str:
     return {'kiss-matcher': 'KISS-Matcher (its voxels + Faster-PFH, GNC-TLS)'}.get(name, name)
 
@@ -291,14 +289,6 @@ def _pm(stats: dict, digits: int) -> str:
         return '-'
     std = '' if stats['std'] is None else f' +- {stats["std"]:.{digits}f}'
     return f'{stats["mean"]:.{digits}f}{std}'
-
-
-def _num(value: float | None, digits: int) -> str:
-    return '-' if value is None else f'{value:.{digits}f}'
-
-
-def _pct(value: float | None) -> str:
-    return '-' if value is None else f'{100 * value:.1f} %'
 
 
 def _save(fig: plt.Figure, path: str | Path) -> None:

@@ -1,7 +1,7 @@
 """Rigid-pose helpers: quaternion <-> rotation, 4x4 <-> (translation, quaternion), pose messages.
 
 Pure numpy. Quaternions are (x, y, z, w), the order of geometry_msgs/Quaternion. Every function
-accepts a batch: leading dimensions are kept.
+but ``rotation_zyx`` (one set of Euler angles) accepts a batch: leading dimensions are kept.
 """
 
 import numpy as np
@@ -63,6 +63,16 @@ def matrix_to_quat(rot: ArrayLike) -> np.ndarray:
     q = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., 3:] < 0, -q, q)
+
+
+def rotation_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Return the 3x3 rotation Rz(yaw) @ Ry(pitch) @ Rx(roll) (angles in radians)."""
+    cr, sr, cp, sp, cy, sy = (np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch),
+                              np.cos(yaw), np.sin(yaw))  # fmt: skip
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return rz @ ry @ rx
 
 
 def pose_from_xyz_quat(t: ArrayLike, q: ArrayLike) -> np.ndarray:

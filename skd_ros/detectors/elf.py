@@ -20,7 +20,6 @@ if TYPE_CHECKING:
     from skd_ros.nn.featnet import FeatNet
     from skd_ros.pipeline import PipelineConfig
 
-NMS_MAX_NEIGHBORS = 50
 HISTOGRAM_BINS = 256
 
 
@@ -69,7 +68,7 @@ class ElfDetector(Detector):
         result = cached_saliency(model, cloud, candidates, self.mode, dtype=self.dtype)
         score = result.initial[self.layer].norm(dim=1)
         if self.config.nms_radius > 0:
-            keep = radius_nms(cloud[candidates], score, self.config.nms_radius, NMS_MAX_NEIGHBORS)
+            keep = radius_nms(cloud[candidates], score, self.config.nms_radius)
         else:
             keep = torch.argsort(score, descending=True, stable=True)
         floor = kapur_score_threshold(score[keep])

@@ -19,7 +19,6 @@ from skd_ros.nn.ops import radius_nms
 if TYPE_CHECKING:
     from skd_ros.nn.featnet import FeatNet
 
-NMS_MAX_NEIGHBORS = 50
 MIN_RELATIVE_ATTENTION = 0.01
 
 
@@ -39,9 +38,7 @@ class FeatNetDetector(Detector):
         attention, orientation = detection['attention'], detection['orientation']
         # Stage 2: NMS over the 50 nearest neighbours within the radius (sorted by score).
         if self.config.nms_radius > 0:
-            keep = radius_nms(
-                cloud[candidates], attention, self.config.nms_radius, NMS_MAX_NEIGHBORS
-            )
+            keep = radius_nms(cloud[candidates], attention, self.config.nms_radius)
         else:
             keep = torch.argsort(attention, descending=True, stable=True)
         # Stage 3: relative and absolute thresholds, then top K.

@@ -29,8 +29,6 @@ if TYPE_CHECKING:
     from skd_ros.nn.featnet import FeatNet
     from skd_ros.pipeline import PipelineConfig
 
-NMS_MAX_NEIGHBORS = 50
-
 
 class SaliencyDetector(Detector):
     """Top K by the untrained saliency score s_i at ``layer`` (paper ablation)."""
@@ -95,7 +93,7 @@ class SkdDetector(Detector):
         logits, descriptor = self.logits(cloud, model, candidates)
         prob = torch.sigmoid(logits)
         if self.use_nms and self.config.nms_radius > 0:
-            keep = radius_nms(cloud[candidates], prob, self.config.nms_radius, NMS_MAX_NEIGHBORS)
+            keep = radius_nms(cloud[candidates], prob, self.config.nms_radius)
         else:
             keep = torch.argsort(prob, descending=True, stable=True)
         keep = keep[prob[keep] >= self.config.score_threshold][:k]

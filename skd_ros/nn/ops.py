@@ -21,6 +21,7 @@ import torch
 
 _CDIST_CHUNK_ELEMENTS = 1 << 24  # distance-matrix entries per chunk on the dense path
 _PREFIX_MIN_CENTERS_RATIO = 16  # prefix searches pay off from n/16 centres (3 trees to build)
+NMS_MAX_NEIGHBORS = 50  # 3DFeat-Net's NMS: neighbours compared within the radius
 
 
 def group(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -207,7 +208,7 @@ def farthest_point_sampling(points: torch.Tensor, m: int) -> torch.Tensor:
 
 
 def radius_nms(
-    xyz: torch.Tensor, score: torch.Tensor, radius: float, max_neighbors: int = 50
+    xyz: torch.Tensor, score: torch.Tensor, radius: float, max_neighbors: int = NMS_MAX_NEIGHBORS
 ) -> torch.Tensor:
     """Keep local score maxima (3DFeat-Net's NMS).
 

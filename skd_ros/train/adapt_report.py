@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 
 from skd_ros.datasets._geometry import pose_to_xyz_quat  # noqa: E402
 from skd_ros.evaluation import EvalPair, EvaluationConfig, evaluate_pairs  # noqa: E402
+from skd_ros.formatting import number
 from skd_ros.metrics import (  # noqa: E402
     SUCCESS_RRE_DEG,
     SUCCESS_RTE_M,
@@ -186,7 +187,7 @@ def results_table(rows: dict[str, dict]) -> str:
             f'| {name} | {r["matching_score_1m"]:.3f} | {_change(r)} | '
             f'{r["repeatability_0.5m"]:.3f} | {reg["successes"]}/{reg["pairs"]} | '
             f'{_mean(reg["rte_m"], 3)} | {_mean(reg["rre_deg"], 2)} | '
-            f'{_num(reg["inlier_ratio_mean"], 3)} |'
+            f'{number(reg["inlier_ratio_mean"], 3)} |'
         )
     return '\n'.join(lines)
 
@@ -297,7 +298,7 @@ def _featnet_choice(choice: dict) -> str:
 def _guard(guard: dict) -> str:
     scores = '; '.join(
         f'{name} shipped {g["shipped"]:.3f}, floor {g["floor"]:.3f}, '
-        f'adapted {_num(g["adapted"], 3)}'
+        f'adapted {number(g["adapted"], 3)}'
         for name, g in (('skd', guard['skd']), ('skd_fast', guard['skd_fast']))
     )
     return (
@@ -326,7 +327,3 @@ def _stages(minutes: dict[str, float]) -> str:
 
 def _mean(stats: dict, digits: int) -> str:
     return '-' if stats['mean'] is None else f'{stats["mean"]:.{digits}f}'
-
-
-def _num(value: float | None, digits: int) -> str:
-    return '-' if value is None else f'{value:.{digits}f}'

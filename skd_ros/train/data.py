@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from skd_ros.datasets._geometry import rotation_zyx
 from skd_ros.nn.ops import farthest_point_sampling, voxel_downsample
 from skd_ros.sim import PairSampler, SamplerConfig
 
@@ -168,16 +169,6 @@ def load_real_scans(root: Path, exclude: tuple[str, ...] = ()) -> dict[str, np.n
     return scans
 
 
-def _rotation(angles: np.ndarray) -> np.ndarray:
-    """ZYX rotation matrix from (roll, pitch, yaw)."""
-    r, p, y = angles
-    cx, sx, cy, sy, cz, sz = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    return rz @ ry @ rx
-
-
 class TripletSampler:
     """Draws (anchor, positive, negative) triplets from real scans; reproducible per seed."""
 
@@ -201,7 +192,7 @@ class TripletSampler:
         angles = np.clip(self.rng.normal(0, c.rot_sigma, 3), -c.rot_clip, c.rot_clip)
         if c.random_yaw:
             angles[2] = self.rng.uniform(0, 2 * np.pi)
-        return _rotation(angles)
+        return rotation_zyx(*angles)
 
     def _cloud(self, xyz: np.ndarray, keep: float) -> np.ndarray:
         """Voxelise on a randomly shifted grid, subsample, crop to a disc, jitter."""

@@ -51,6 +51,7 @@ import torch
 from tqdm import tqdm
 
 from skd_ros.evaluation import fpfh_at, yaw_matrix
+from skd_ros.formatting import number
 from skd_ros.nn.featnet import FeatNet
 from skd_ros.nn.ops import farthest_point_sampling, knn
 from skd_ros.pipeline import Pipeline, PipelineConfig
@@ -228,10 +229,10 @@ def format_table(results: dict) -> str:
     ]
     for condition, methods in results['results'].items():
         for method, r in methods.items():
-            per_world = ' | '.join(_num(r['per_world'][s]['fpr']) for s in WORLD_STYLES)
+            per_world = ' | '.join(number(r['per_world'][s]['fpr']) for s in WORLD_STYLES)
             lines.append(
-                f'| {condition} | {method} | {_num(r["fpr"])} | {per_world} | {r["matching"]} | '
-                f'{_num(r["mean_matching"])} | {_num(r["mean_non_matching"])} |'
+                f'| {condition} | {method} | {number(r["fpr"])} | {per_world} | {r["matching"]} | '
+                f'{number(r["mean_matching"])} | {number(r["mean_non_matching"])} |'
             )
     return '\n'.join(lines)
 
@@ -328,10 +329,6 @@ def _cat(parts: list[np.ndarray]) -> np.ndarray:
 
 def _fail(name: str, value, allowed: str) -> None:
     raise DescriptorEvalError(f'DescriptorEvalConfig.{name}={value!r}: must be {allowed}')
-
-
-def _num(value: float | None) -> str:
-    return '-' if value is None else f'{value:.3f}'
 
 
 if __name__ == '__main__':

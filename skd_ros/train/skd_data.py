@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from skd_ros.datasets._geometry import rotation_zyx
 from skd_ros.detectors.base import random_subset
 from skd_ros.nn.featnet import FeatNet
 from skd_ros.nn.saliency import LAYERS, compute_saliency
@@ -65,27 +66,12 @@ def cache_dir(config: SkdDataConfig) -> Path:
     return Path(config.cache) / f'{name}_{config.sim_sources}'
 
 
-def _rotation(yaw: float, roll: float, pitch: float) -> np.ndarray:
-    cy, sy, cr, sr, cp, sp = (
-        np.cos(yaw),
-        np.sin(yaw),
-        np.cos(roll),
-        np.sin(roll),
-        np.cos(pitch),
-        np.sin(pitch),
-    )
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    return rz @ ry @ rx
-
-
 def _moved_copy(scan: np.ndarray, config: SkdDataConfig, rng: np.random.Generator):
     """Source = R (resampled, jittered scan) + t; returns (source, T_target_source)."""
     keep = rng.random(len(scan)) < config.keep_fraction
     noise = np.clip(rng.normal(0, config.jitter_sigma, (int(keep.sum()), 3)), -0.05, 0.05)
     tilt = np.clip(rng.normal(0, config.tilt_sigma_rad, 2), -0.06, 0.06)
-    rotation = _rotation(rng.uniform(0, 2 * np.pi), tilt[0], tilt[1])
+    rotation = rotation_zyx(tilt[0], tilt[1], rng.uniform(0, 2 * np.pi))
     shift = np.append(rng.uniform(-1, 1, 2) * config.max_shift_m / np.sqrt(2), 0.0)
     source = (scan[keep] + noise) @ rotation.T + shift
     moved = np.eye(4)
@@ -97,7 +83,7 @@ def sim_pair(sampler, index: int, rng: np.random.Generator):
     """Return pair ``index`` of a simulated ``sampler``: target, source (yawed at random), T."""
     pair = sampler.pair(index)
     yaw = np.eye(4)
-    yaw[:3, :3] = _rotation(rng.uniform(0, 2 * np.pi), 0.0, 0.0)
+    yaw[:3, :3] = rotation_zyx(0.0, 0.0, rng.uniform(0, 2 * np.pi))
     source = (pair.source @ yaw[:3, :3].T).astype(np.float32)
     return pair.target, source, pair.T_target_source @ np.linalg.inv(yaw)
 
