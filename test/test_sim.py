@@ -336,3 +336,11 @@ def test_stats_estimators_on_kitti_and_simulation(hdl64_sequence):
     scan = hdl64_sequence.frame(0).scan
     truth = np.isin(scan.labels, [Label.ROAD, Label.SIDEWALK, Label.TERRAIN]).mean()
     assert ground_mask(scan.xyz).mean() == pytest.approx(truth, abs=0.05)
+
+
+def test_every_style_names_registered_block_kinds_and_finisher():
+    from skd_ros.sim.world import _STYLES, BLOCK_KINDS, SCENE_FINISHERS
+
+    for name, style in _STYLES.items():
+        assert set(style.block_kinds) <= set(BLOCK_KINDS), name
+        assert style.scene in SCENE_FINISHERS, name

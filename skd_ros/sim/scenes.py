@@ -1,9 +1,10 @@
 """Blocks of the scenes beyond streets: indoor floors, building sites and forests.
 
-`SceneBlocks` is mixed into the world generator (`skd_ros.sim.world`), which calls
+`SceneBlocks` is mixed into the world generator (`skd_ros.sim.world`), which calls a
 `_block_<kind>(x0, x1, y0, y1)` for every block between the grid's corridors, aisles or trails
-and then `_finish_<scene>()`; the methods queue primitives with the generator's `box`,
-`local_box`, `mesh` and `rng` (all numbers drawn from it, so a world stays deterministic).
+and then a `_finish_<scene>()`, through its `BLOCK_KINDS` and `SCENE_FINISHERS` tables; the
+methods queue primitives with the generator's `box`, `local_box`, `mesh` and `rng` (all numbers
+drawn from it, so a world stays deterministic).
 
 - indoor: blocks of rooms (walls with doors along the corridors, partitions, desks, cabinets,
   shelves) or halls (pillars, racks, pallets, a 6-10 m ceiling); corridor ceilings at one

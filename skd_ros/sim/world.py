@@ -255,8 +255,8 @@ class _Generator(SceneBlocks):
                 kinds = list(self.style.block_kinds)
                 p = np.array([self.style.block_kinds[k] for k in kinds])
                 kind = kinds[self.rng.choice(len(kinds), p=p / p.sum())]
-                getattr(self, f'_block_{kind}')(x0, x1, y0, y1)
-        getattr(self, f'_finish_{self.style.scene}')()
+                BLOCK_KINDS[kind](self, x0, x1, y0, y1)
+        SCENE_FINISHERS[self.style.scene](self)
         for label, items in self.boxes.items():
             rows = np.array([r for r, _ in items])
             albedo = np.array([a for _, a in items])
@@ -809,3 +809,29 @@ class _Generator(SceneBlocks):
             t = t[clear(t, 8.0) & (rng.random(len(t)) < st.parked_car_prob)]
             yaw = np.arctan2(along[1], along[0]) + (np.pi if side < 0 else 0.0)
             self._cars(at(t, hw - 1.1), np.full(len(t), yaw))
+
+
+# Every block kind a style's `block_kinds` may name, and every `scene` finisher: the generator
+# calls them through these tables (explicit, so a reader finds each caller).
+BLOCK_KINDS = {
+    'buildings': _Generator._block_buildings,
+    'houses': _Generator._block_houses,
+    'park': _Generator._block_park,
+    'forest': _Generator._block_forest,
+    'parking': _Generator._block_parking,
+    'open': _Generator._block_open,
+    'rooms': _Generator._block_rooms,
+    'hall': _Generator._block_hall,
+    'structure': _Generator._block_structure,
+    'piles': _Generator._block_piles,
+    'containers': _Generator._block_containers,
+    'yard': _Generator._block_yard,
+    'woods': _Generator._block_woods,
+    'clearing': _Generator._block_clearing,
+}
+SCENE_FINISHERS = {
+    'streets': _Generator._finish_streets,
+    'indoor': _Generator._finish_indoor,
+    'construction': _Generator._finish_construction,
+    'forest': _Generator._finish_forest,
+}
