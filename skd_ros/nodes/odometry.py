@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from skd_ros.mapping.keyframes import moved_beyond
+from skd_ros.nn.ops import voxel_downsample
 from skd_ros.registration import (
     SOLVERS,
     AcceptanceConfig,
@@ -138,8 +140,9 @@ class OdometryChain:
         self, xyz: np.ndarray, descriptor: np.ndarray, cloud: np.ndarray | None = None
     ) -> Step:
         """Register one scan (keypoints ``xyz`` (K, 3), ``descriptor`` (K, D)) and chain it."""
-        if cloud is not None and self.config.icp_refine:
-            cloud = voxel_downsample(cloud, self.config.icp_voxel_size)
+        size = self.config.icp_voxel_size
+        if cloud is not None and self.config.icp_refine and size > 0 and len(cloud):
+            cloud = voxel_downsample(np.asarray(cloud, dtype=np.float32), size)[0]
         previous = self._pose
         if self._reference is None:
             self._reference = Frame(xyz, descriptor, cloud, np.eye(4))
@@ -192,16 +195,5 @@ class OdometryChain:
 
     def _far(self, transform: np.ndarray) -> bool:
         """Whether ``transform`` moves beyond the keyframe distance or angle."""
-        distance = float(np.linalg.norm(transform[:3, 3]))
-        cos = np.clip((np.trace(transform[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        angle = float(np.degrees(np.arccos(cos)))
-        return distance >= self.config.keyframe_distance or angle >= self.config.keyframe_angle_deg
-
-
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Keep the first point in each ``voxel_size`` cube (no-op for a size of 0)."""
-    if voxel_size <= 0 or len(points) == 0:
-        return points
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return points[np.sort(first)]
+        c = self.config
+        return moved_beyond(np.eye(4), transform, c.keyframe_distance, c.keyframe_angle_deg)
