@@ -51,6 +51,17 @@ def _cpu_has_bf16() -> bool:
     return any(flag in flags for flag in _CPU_BF16_FLAGS)
 
 
+def to_orientation_frame(offsets: torch.Tensor, orientation: torch.Tensor) -> torch.Tensor:
+    """Rotate neighbourhood offsets (..., 3) by -t about z: into the orientation's frame.
+
+    ``orientation``: unit (cos t, sin t) (..., 2), broadcastable against ``offsets``' leading
+    dimensions (the training and the fused inference paths both rotate with this).
+    """
+    cos, sin = orientation[..., :1], orientation[..., 1:]
+    ox, oy = offsets[..., :1], offsets[..., 1:2]
+    return torch.cat([cos * ox + sin * oy, cos * oy - sin * ox, offsets[..., 2:]], dim=-1)
+
+
 class WeightsError(ValueError):
     """A weights file is missing, unreadable or does not fit the model."""
 
@@ -237,15 +248,7 @@ class FeatNet(nn.Module):
     def _describe(self, points, centers, idx, orientation, return_activations: bool) -> dict:
         x = self._offsets(points, centers, idx)
         if orientation is not None:
-            cos, sin = orientation[..., :1].unsqueeze(2), orientation[..., 1:].unsqueeze(2)
-            x = torch.cat(
-                [
-                    cos * x[..., :1] + sin * x[..., 1:2],
-                    -sin * x[..., :1] + cos * x[..., 1:2],
-                    x[..., 2:],
-                ],
-                dim=-1,
-            )
+            x = to_orientation_frame(x, orientation.unsqueeze(2))
         acts = []
         for layer in self.desc_mlp1:
             x = layer(x)
@@ -448,10 +451,7 @@ def _describe_block(
     saliency_layers: tuple[int, ...],
 ) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
     """Descriptors (m,D) and centre gradients {layer: (m,3)} (times the radius) of one block."""
-    # rotate each neighbourhood by -t about z (the regressed orientation's frame)
-    cos, sin = orientation[:, None, :1], orientation[:, None, 1:]
-    ox, oy = offsets[..., :1], offsets[..., 1:2]
-    local = torch.cat([cos * ox + sin * oy, cos * oy - sin * ox, offsets[..., 2:]], dim=-1)
+    local = to_orientation_frame(offsets, orientation[:, None])
     acts = [_relu_linear(local, w.desc_first).to(w.dtype)]
     for wb in w.desc_hidden:
         acts.append(_relu_linear(acts[-1], wb))
