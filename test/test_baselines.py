@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from skd_ros.detectors.elf import ElfDetector, kapur_score_threshold, kapur_threshold
-from skd_ros.detectors.iss import IssDetector, iss_indices
+from skd_ros.detectors.iss import IssDetector, iss_indices, smallest_eigenvalue
 from skd_ros.evaluation import fpfh_features, yaw_matrix
 from skd_ros.nn.featnet import FeatNet
 from skd_ros.pipeline import PipelineConfig
@@ -82,10 +82,22 @@ def test_iss_indices_are_valid_input_rows():
 def test_iss_detector_top_k_by_lambda3():
     cloud = torch.from_numpy(_boxes())
     selection = IssDetector(PipelineConfig(detector='iss')).select(cloud, None, 10)
-    assert 0 < len(selection.index) <= 10
-    assert selection.index.max() < len(cloud)
-    assert torch.all(selection.score[:-1] >= selection.score[1:])
-    assert torch.all(selection.score >= 0)
+    candidates = torch.from_numpy(iss_indices(cloud.numpy()))
+    assert len(candidates) > 10  # so that the choice of 10 means something
+    lam = smallest_eigenvalue(cloud, cloud[candidates])
+    order = torch.argsort(lam, descending=True, stable=True)[:10]
+    assert selection.index.tolist() == candidates[order].tolist()  # the largest lambda_3 first
+    torch.testing.assert_close(selection.score, lam[order])
+
+
+def test_smallest_eigenvalue_by_hand():
+    rng = np.random.default_rng(0)
+    flat = np.c_[rng.uniform(-0.5, 0.5, (200, 2)), np.zeros(200)].astype(np.float32)
+    blob = rng.normal(scale=0.3, size=(200, 3)).astype(np.float32)
+    centre = torch.zeros(1, 3)
+    assert smallest_eigenvalue(torch.from_numpy(flat), centre).item() < 1e-6  # a plane
+    sampled = smallest_eigenvalue(torch.from_numpy(blob), centre).item()
+    assert 0.03 < sampled < 0.09  # ~0.3^2 (a 1 m ball cuts the tails a little)
 
 
 def test_elf_detector_valid_selection():

@@ -51,6 +51,13 @@ def test_a_training_state_round_trips_with_weights_only(tmp_path):
     net.load_state_dict(loaded['model'])
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     opt.load_state_dict(loaded['optimizer'])  # the Adam moments and step come back
+    moments, saved = opt.state_dict()['state'], state['optimizer']['state']
+    assert moments and moments.keys() == saved.keys()
+    for key, values in moments.items():
+        assert set(values) == {'step', 'exp_avg', 'exp_avg_sq'}
+        for name, value in values.items():
+            torch.testing.assert_close(value, saved[key][name])
+            assert name == 'step' or value.abs().sum() > 0  # one Adam step: moments are set
     # The RNG streams continue where they were saved.
     rng = np.random.default_rng()
     rng.bit_generator.state = loaded['sampler_rng']

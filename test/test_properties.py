@@ -4,7 +4,8 @@
   fewer with skip_nonfinite) whose values are the bytes at x's, y's and z's offsets, or raises
   CloudFormatError; nothing else escapes.
 - Pipeline ('random', 'featnet', a few 'skd'): any array either gives finite keypoints, scores
-  and unit descriptors, at most K of them, or raises ValueError.
+  and unit descriptors, at most K of them, or raises ValueError for an array that is not
+  (N, >= 3) or, with 'skd', holds too few points for its context network.
 
 `SKD_PROPERTY_EXAMPLES=N` sets the examples: N for the codec, N // 10 for the random/featnet
 pipeline and N // 200 for skd (a pipeline case costs 10-200 ms); bench:
@@ -191,7 +192,9 @@ def point_arrays(draw: st.DrawFn) -> np.ndarray:
 def assert_finite_keypoints_or_value_error(pipeline: Pipeline, points: np.ndarray, k: int):
     try:
         found = pipeline.run(points, k)
-    except ValueError:
+    except ValueError as error:  # its refusals: not (N, >= 3), or too few points for SKD
+        wrong_shape = points.ndim != 2 or points.shape[1] < 3
+        assert wrong_shape or 'need at least' in str(error), f'{error} on a {points.shape} array'
         event('ValueError')
         return
     event('keypoints' if len(found) else 'no keypoints')
