@@ -12,6 +12,7 @@ from conftest import shared_data
 
 from skd_ros.datasets.kitti import read_bin
 from skd_ros.detectors import make_detector
+from skd_ros.detectors.base import random_subset
 from skd_ros.detectors.skd import SaliencyDetector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
 from skd_ros.nn.saliency import (
@@ -226,11 +227,16 @@ def test_a_scan_in_several_pairs_learns_its_match_rate():
 
 def test_saliency_detector_selects_top_k(model):
     cloud = _cloud()
-    detector = SaliencyDetector(PipelineConfig(detector='featnet', num_candidates=300))
+    config = PipelineConfig(detector='featnet', num_candidates=300, precision='fp32')
+    detector = SaliencyDetector(config)
     with torch.inference_mode():
         selection = detector.select(cloud, model, 50)
     assert len(selection.index) == 50 and selection.index.unique().numel() == 50
-    assert torch.all(selection.score[:-1] >= selection.score[1:])
+    candidates = random_subset(len(cloud), 300, config.seed, 'cpu')
+    score = autograd_saliency(model, cloud, candidates, (4,), 'center').score[4]  # the reference
+    best = torch.argsort(score, descending=True)[:50]
+    assert set(selection.index.tolist()) == set(candidates[best].tolist())
+    torch.testing.assert_close(selection.score, score[best], rtol=1e-4, atol=1e-6)
 
 
 def test_skd_detector_on_kitti_scan_with_shipped_weights():
