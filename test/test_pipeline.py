@@ -112,6 +112,12 @@ def test_random_detector_is_uniform_seeded_and_distinct():
     assert torch.equal(a.index, b.index) and not torch.equal(a.index, c.index)
     assert len(torch.unique(a.index)) == 100 and torch.all(a.score == 1)
     assert len(make_detector('random', PipelineConfig()).select(cloud[:7], None, 100).index) == 7
+    counts = torch.zeros(1000)
+    for seed in range(200):  # uniform: every tenth of the cloud is drawn a tenth of the time
+        counts[
+            make_detector('random', PipelineConfig(seed=seed)).select(cloud, None, 100).index
+        ] += 1
+    assert torch.all((counts.reshape(10, 100).sum(dim=1) - 2000).abs() < 200)  # ~5 sigma
 
 
 # -- pipeline -------------------------------------------------------------------------------
