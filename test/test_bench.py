@@ -1,6 +1,7 @@
 """skd_bench: every pipeline reports every stage it has, with peak memory, on the same scans."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -30,8 +31,9 @@ def bench_results(tmp_path_factory):
             '--detectors', 'random', '--num-keypoints', '64', '--repeats', '1',
             '--scaling', 'random', '--points', '2000', '--k-sweep', '32',
             '--json', str(out)]  # fmt: skip
+    started = time.perf_counter()
     assert bench_main(args) == 0
-    return json.loads(out.read_text())
+    return {**json.loads(out.read_text()), 'elapsed_ms': 1000 * (time.perf_counter() - started)}
 
 
 def test_every_pipeline_reports_its_stages_and_memory(bench_results):
@@ -40,8 +42,9 @@ def test_every_pipeline_reports_its_stages_and_memory(bench_results):
     for name in ('random', 'iss+fpfh'):
         stages = methods[name]['stages']
         assert set(STAGES) <= set(stages)
-        total = sum(stages[s]['wall_ms'] for s in STAGES)
-        assert stages['total']['wall_ms'] == pytest.approx(total)
+        # measured, not made up: every stage took time, and a pair fits in the whole run's
+        assert all(stages[s]['wall_ms'] > 0 for s in STAGES), stages
+        assert stages['total']['wall_ms'] < bench_results['elapsed_ms']
         assert methods[name]['peak_rss_mb'] >= methods[name]['rss_after_load_mb'] > 0
     assert set(methods['fpfh']['stages']) >= {'preprocess', 'describe', 'ransac'}
     kiss = methods['kiss-matcher']
