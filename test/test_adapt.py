@@ -128,7 +128,9 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
         change = adapted['registration']['successes'] - shipped['registration']['successes']
         assert change == len(changes['gained']) - len(changes['lost']), detector
         ms = adapted['matching_change']  # the same pooled score, from the per-pair rows
-        if ms is not None:
+        if ms is None:  # undefined only where the shipped weights matched nothing
+            assert shipped['matching_score_1m'] == 0, detector
+        else:
             ratio = adapted['matching_score_1m'] / shipped['matching_score_1m'] - 1
             assert ms['relative'] == pytest.approx(ratio) and ms['low'] <= ratio <= ms['high']
         assert f'- {detector}: MS@1m ' in report
