@@ -142,3 +142,9 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     assert len(Pipeline(config).run(_scene(n=3000).numpy(), num_keypoints=32)) == 32
     train_main([*args, '--max-steps', '6', '--resume'])
     assert load_checkpoint(out / 'checkpoint.pt')['step'] == 6
+    rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
+    assert [r['step'] for r in rows if 'step' in r] == [1, 2, 3, 4, 5, 6]  # went on from 4
+    straight = tmp_path / 'straight'  # resumed = never interrupted, to the bit
+    train_main([str(straight) if a == str(out) else a for a in args] + ['--max-steps', '6'])
+    resumed, whole = (load_checkpoint(d / 'checkpoint.pt')['net'] for d in (out, straight))
+    assert all(torch.equal(resumed[k], whole[k]) for k in whole)
