@@ -317,7 +317,14 @@ class RowLog:
     """Append rows as JSON lines, flushed at once, so an interrupted run loses at most one."""
 
     def __init__(self, run: Path) -> None:
-        self.file = (Path(run) / ROWS_FILE).open('a')
+        path = Path(run) / ROWS_FILE
+        if path.is_file():  # drop a torn last line, or the next row would be glued onto it
+            data = path.read_bytes()
+            end = data.rfind(b'\n') + 1
+            if end < len(data):
+                with path.open('r+b') as stream:
+                    stream.truncate(end)
+        self.file = path.open('a')
 
     def __call__(self, row: dict) -> None:
         """Append one row."""

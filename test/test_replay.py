@@ -138,10 +138,16 @@ def test_resume_continues_an_interrupted_run(sim_run, capsys):
     run, _ = sim_run
     before = json.loads((run / 'results.json').read_text())
     rows = (run / 'rows.jsonl').read_text().splitlines()
-    (run / 'rows.jsonl').write_text('\n'.join(rows[:2]) + '\n' + rows[2][:20])  # torn line
+    kept = [json.dumps({**json.loads(row), 'kept': True}) for row in rows[:2]]  # a marker
+    (run / 'rows.jsonl').write_text('\n'.join(kept) + '\n' + rows[2][:20])  # then a torn line
     (run / 'results.json').unlink()
     assert replay_main(['--resume', str(run), '--no-progress']) == 0
     after = json.loads((run / 'results.json').read_text())
+    resumed = (run / 'rows.jsonl').read_text().splitlines()
+    assert resumed[:2] == kept and len(resumed) == len(rows)  # kept, not recomputed; rest redone
+    untimed = [[{k: v for k, v in json.loads(r).items() if k != 'time_ms'} for r in part]
+               for part in (resumed[2:], rows[2:])]  # fmt: skip
+    assert untimed[0] == untimed[1]  # the redone rows: the same numbers, each readable again
     for method in ('random', 'random+fpfh'):
         a, b = before['detectors'][method]['64'], after['detectors'][method]['64']
         assert (
