@@ -38,6 +38,7 @@ from skd_ros.cloud import points_from_xyz
 from skd_ros.datasets import BagWriter, DatasetError, open_dataset, read_pairs
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.evaluation import EvalPair, EvaluationConfig, yawed_pair
+from skd_ros.jsonl import open_appending
 from skd_ros.kiss import KISS_MATCHER
 from skd_ros.nodes.messages import descriptor_fields
 from skd_ros.pipeline import ConfigError, Pipeline, PipelineConfig
@@ -317,14 +318,7 @@ class RowLog:
     """Append rows as JSON lines, flushed at once, so an interrupted run loses at most one."""
 
     def __init__(self, run: Path) -> None:
-        path = Path(run) / ROWS_FILE
-        if path.is_file():  # drop a torn last line, or the next row would be glued onto it
-            data = path.read_bytes()
-            end = data.rfind(b'\n') + 1
-            if end < len(data):
-                with path.open('r+b') as stream:
-                    stream.truncate(end)
-        self.file = path.open('a')
+        self.file = open_appending(Path(run) / ROWS_FILE)  # a torn last row is cut off
 
     def __call__(self, row: dict) -> None:
         """Append one row."""

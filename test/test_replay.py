@@ -210,3 +210,16 @@ def test_bad_input_is_one_line_and_exit_code_2(sim_bag, tmp_path, capsys, args, 
     assert replay_main([*args, '--out', str(tmp_path / 'out'), '--no-progress']) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith('skd_replay: error:') and message in err and '\n' not in err
+
+
+def test_an_appended_log_cuts_a_torn_last_line_first(tmp_path):
+    from skd_ros.jsonl import open_appending
+
+    path = tmp_path / 'log.jsonl'
+    path.write_text('{"step": 1}\n{"step": 2}\n{"st')  # killed while writing step 3
+    with open_appending(path) as log:
+        log.write('{"step": 3}\n')
+    assert [json.loads(line)['step'] for line in path.read_text().splitlines()] == [1, 2, 3]
+    with open_appending(tmp_path / 'new.jsonl') as log:  # a new file is just created
+        log.write('{"step": 1}\n')
+    assert (tmp_path / 'new.jsonl').read_text() == '{"step": 1}\n'

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from skd_ros.jsonl import open_appending
 from skd_ros.nn.skd import PCA, file_sha256
 from skd_ros.nn.xconv import ContextConfig, ContextNet
 from skd_ros.train.checkpoint import restore_training, save_training
@@ -80,7 +81,7 @@ def train_context(cfg: ContextTrainConfig, resume: bool = False) -> Path:
         pred = decoder(net(xyz[None]))[0]
         return (pred - pca(cloud['descriptor'])).square().mean()
 
-    log = (out / 'log.jsonl').open('a')
+    log = open_appending(out / 'log.jsonl')
     start = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc='context')
     while step < cfg.max_steps and time.monotonic() - start < 60 * cfg.max_minutes:

@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from skd_ros.jsonl import open_appending
 from skd_ros.nn.skd import file_sha256
 from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
@@ -118,7 +119,7 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
         'guard_floor': cfg.guard_floor,
     }
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
-    log = (out / 'log.jsonl').open('a')
+    log = open_appending(out / 'log.jsonl')
     log.write(json.dumps(info) + '\n')
 
     def train_step() -> float:

@@ -29,6 +29,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
+from skd_ros.jsonl import open_appending
 from skd_ros.nn.featnet import PRECISIONS, FeatNet, FeatNetConfig, inference_dtype
 from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
 from skd_ros.train.data import (
@@ -290,7 +291,7 @@ def train_featnet(
     model = objective
     if world > 1:
         model = nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
-    log = (out / 'log.jsonl').open('a') if rank == 0 else None
+    log = open_appending(out / 'log.jsonl') if rank == 0 else None
     start = last_ckpt = time.monotonic()
     best_val = float('-inf')  # this process's best validation sum -> featnet_best.pt
     bar = tqdm(total=cfg.max_steps, initial=step, disable=rank != 0, desc='featnet')

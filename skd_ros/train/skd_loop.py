@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from skd_ros.jsonl import open_appending
 from skd_ros.nn.saliency import LAYERS
 from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
@@ -249,7 +250,7 @@ def train_skd(cfg: SkdTrainConfig, resume: bool = False) -> Path:
         'guard_floor': cfg.guard_floor,
     }
     (out / 'config.json').write_text(json.dumps({**asdict(cfg), **info}, indent=2))
-    log = (out / 'log.jsonl').open('a')
+    log = open_appending(out / 'log.jsonl')
     log.write(json.dumps(info) + '\n')
 
     def train_step() -> float:
