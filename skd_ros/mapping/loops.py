@@ -28,6 +28,7 @@ from skd_ros.registration import (
     AcceptanceConfig,
     RansacConfig,
     accept,
+    pose_errors,
     refine_icp,
     register,
     transform_points,
@@ -234,10 +235,8 @@ def loop_metrics(loops: list[Loop], truth: np.ndarray, min_gap_keyframes: int) -
     """
     wrong = 0
     for loop in loops:
-        true = np.linalg.inv(truth[loop.target]) @ truth[loop.source]
-        error = np.linalg.inv(true) @ loop.transform
-        angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
-        wrong += bool(np.linalg.norm(error[:3, 3]) > WRONG_M or angle > WRONG_DEG)
+        error = pose_errors(loop.transform, np.linalg.inv(truth[loop.target]) @ truth[loop.source])
+        wrong += bool(error.rte_m > WRONG_M or error.rre_deg > WRONG_DEG)
     xyz = truth[:, :3, 3]
     distance = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1)
     chances = {

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from skd_ros.datasets import open_dataset
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.mapping.keyframes import KeypointMap, MapError
-from skd_ros.mapping.localise import Localiser, LocaliserConfig
+from skd_ros.mapping.localise import MODES, Localiser, LocaliserConfig
 from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import Pipeline, PipelineConfig
@@ -180,22 +180,18 @@ def localise_recording(
     recognition ranks first (every scan searched globally: it has no tracking), the fix the
     valid one with the most final inliers.
     """
-    scans = list(_scans(recording, progress, 'read'))
-    order = list(range(len(scans)))
-    if config.kidnap_at is not None:
-        if not 0 < config.kidnap_at < len(scans):
-            raise MapError(f'kidnap_at={config.kidnap_at}: must lie within 1..{len(scans) - 1}')
-        jump = config.kidnap_at + len(scans) // 2
-        order = list(range(config.kidnap_at)) + list(range(jump, len(scans)))
     pipeline = Pipeline(config.pipeline)
     localiser = Localiser(keypoint_map, config.localiser)
     positions = keypoint_map.poses()[:, :3, 3]
-    rows = []
-    for step, index in enumerate(tqdm(order, disable=not progress, desc='localise')):
-        scan, truth = scans[index]
+    ranks = max(PLACE_RECALL_AT[-1], config.kiss_candidates)
+    rows, truths = [], []
+    for step, (index, (scan, truth)) in enumerate(_in_order(recording, config, progress)):
+        truths.append(truth)
         started = time.perf_counter()
         found = pipeline.run(scan.points, config.num_keypoints)
         fix = localiser.localise(found.xyz, found.descriptor)
+        vector = localiser.place.describe(found.xyz, found.descriptor)
+        ranked = [i for i, _ in localiser.place.query(vector, ranks)]  # recall and KISS's row
         row = {
             'step': step,
             'scan': index,
@@ -207,11 +203,9 @@ def localise_recording(
         }
         if truth is not None and np.isfinite(truth).all():
             row['in_map'] = bool(np.linalg.norm(positions - truth[:3, 3], axis=1).min() < IN_MAP_M)
-            ranked = localiser.place.query(
-                localiser.place.describe(found.xyz, found.descriptor), PLACE_RECALL_AT[-1]
-            )
             row['place_m'] = [
-                float(np.linalg.norm(positions[i] - truth[:3, 3])) for i, _ in ranked
+                float(np.linalg.norm(positions[i] - truth[:3, 3]))
+                for i in ranked[: PLACE_RECALL_AT[-1]]
             ]
             if fix.pose is not None:
                 error = pose_errors(fix.pose, truth)
@@ -221,8 +215,8 @@ def localise_recording(
                 and row['rre_deg'] <= LOCALISED_DEG
             )  # fmt: skip
         if kiss_clouds is not None:
-            row['kiss_matcher'] = _kiss_fix(localiser, keypoint_map, kiss_clouds, scan.points,
-                                            found, truth, config.kiss_candidates)  # fmt: skip
+            row['kiss_matcher'] = _kiss_fix(keypoint_map, kiss_clouds, scan.points,
+                                            ranked[: config.kiss_candidates], truth)  # fmt: skip
         rows.append(row)
     results = _localise_summary(rows, config, recording)
     if kiss_clouds is not None:
@@ -235,18 +229,35 @@ def localise_recording(
         }
     out.mkdir(parents=True, exist_ok=True)
     (out / 'results.json').write_text(json.dumps(results, indent=1) + '\n')
-    _plot_localisation(keypoint_map, scans, rows, out / 'localisation.png')
+    _plot_localisation(keypoint_map, truths, rows, out / 'localisation.png')
     return results
 
 
-def _kiss_fix(localiser, keypoint_map, clouds, points, found, truth, candidates: int) -> dict:
-    """KISS-Matcher's answer for one scan (see ``localise_recording``)."""
+def _in_order(recording: Recording, config: LocaliseRunConfig, progress: bool):
+    """Yield (scan index, (scan, truth)) in the order localised.
+
+    Streamed, unless a kidnap reorders them: then the recording is read first, and scans
+    0..N-1 come, then those from half the recording on.
+    """
+    scans = _scans(recording, progress, 'localise')
+    if config.kidnap_at is None:
+        yield from enumerate(scans)
+        return
+    scans = list(scans)
+    if not 0 < config.kidnap_at < len(scans):
+        raise MapError(f'kidnap_at={config.kidnap_at}: must lie within 1..{len(scans) - 1}')
+    jump = config.kidnap_at + len(scans) // 2
+    for index in [*range(config.kidnap_at), *range(jump, len(scans))]:
+        yield index, scans[index]
+
+
+def _kiss_fix(keypoint_map, clouds, points, candidates: list[int], truth) -> dict:
+    """KISS-Matcher's answer for one scan against ``candidates`` (see ``localise_recording``)."""
     from skd_ros.kiss import kiss_matcher_pair
 
     started = time.perf_counter()
-    vector = localiser.place.describe(found.xyz, found.descriptor)
     best, best_inliers = None, -1
-    for index, _ in localiser.place.query(vector, candidates):
+    for index in candidates:
         keyframe = keypoint_map.keyframes[index]
         pair = kiss_matcher_pair(clouds[keyframe.stamp_ns], np.asarray(points[:, :3]))
         if pair.valid and pair.inliers > best_inliers:
@@ -266,7 +277,7 @@ def _localise_summary(rows: list[dict], config: LocaliseRunConfig, recording: Re
         'input': str(recording.path),
         'scans': len(rows),
         'fixes': sum(r['mode'] != 'lost' for r in rows),
-        'modes': {m: sum(r['mode'] == m for r in rows) for m in ('tracking', 'global', 'lost')},
+        'modes': {m: sum(r['mode'] == m for r in rows) for m in MODES},
         'ms_per_scan': float(np.median([r['ms'] for r in rows])) if rows else None,
         'criterion': f'<= {LOCALISED_M} m and <= {LOCALISED_DEG} deg from the ground truth',
         'machine': machine(),
@@ -295,12 +306,12 @@ def _localise_summary(rows: list[dict], config: LocaliseRunConfig, recording: Re
     return summary
 
 
-def _plot_localisation(keypoint_map: KeypointMap, scans, rows: list[dict], path: Path) -> None:
+def _plot_localisation(keypoint_map: KeypointMap, truths, rows: list[dict], path: Path) -> None:
     """Top-down: the map's keyframes, the truth, and each fix coloured by its outcome."""
     fig, ax = plt.subplots(figsize=(6.0, 5.5))
     kf = keypoint_map.poses()[:, :3, 3]
     ax.plot(kf[:, 0], kf[:, 1], '.', color='0.7', ms=4, label='map keyframes')
-    truth = np.array([t[:3, 3] for _, t in scans if t is not None])
+    truth = np.array([t[:3, 3] for t in truths if t is not None])
     if len(truth):
         ax.plot(truth[:, 0], truth[:, 1], 'k-', lw=1, alpha=0.5, label='ground truth')
     for outcome, colour in (('localised', 'tab:green'), ('off', 'tab:red')):
