@@ -28,6 +28,27 @@ _BAG_FILES = ('.bag', '.mcap', '.db3')
 _BAG_FOLDER_FILES = ('.mcap', '.db3', '.db3-shm', '.db3-wal')
 
 
+def header_message(typestore: Any, stamp_ns: int, frame_id: str, ros1: bool = False) -> Any:
+    """Return a std_msgs/Header of ``typestore`` (ROS 1's has a ``seq``, here 0)."""
+    time = typestore.types['builtin_interfaces/msg/Time'](
+        sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9
+    )
+    header_type = typestore.types['std_msgs/msg/Header']
+    if ros1:
+        return header_type(seq=0, stamp=time, frame_id=frame_id)
+    return header_type(stamp=time, frame_id=frame_id)
+
+
+def pose_message(typestore: Any, T: np.ndarray) -> Any:  # noqa: N803 (a transform)
+    """Return the geometry_msgs/Pose of ``typestore`` for the 4x4 pose ``T``."""
+    types = typestore.types
+    t, q = pose_to_xyz_quat(T)
+    return types['geometry_msgs/msg/Pose'](
+        position=types['geometry_msgs/msg/Point'](x=t[0], y=t[1], z=t[2]),
+        orientation=types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]),
+    )
+
+
 class BagWriter:
     """Context manager writing one bag: `with BagWriter(path) as bag: bag.write_cloud(...)`.
 
@@ -77,13 +98,7 @@ class BagWriter:
         stamp_ns = int(stamp_ns)
         if stamp_ns < 0:
             raise ValueError(f'{self.path}: negative stamp {stamp_ns} ns')
-        time = self.typestore.types['builtin_interfaces/msg/Time'](
-            sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9
-        )
-        header_type = self.typestore.types['std_msgs/msg/Header']
-        if self.storage == 'ros1':
-            return header_type(seq=0, stamp=time, frame_id=frame_id)
-        return header_type(stamp=time, frame_id=frame_id)
+        return header_message(self.typestore, stamp_ns, frame_id, ros1=self.storage == 'ros1')
 
     def write(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
         """Serialise `msg` (a class of `self.typestore`, e.g. 'sensor_msgs/msg/PointCloud2')."""
@@ -137,18 +152,18 @@ class BagWriter:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f'{self.path}: pose for {topic} must be a finite 4x4, got {T.shape}')
         types = self.typestore.types
-        t, q = pose_to_xyz_quat(T)
-        quat = types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3])
+        pose = pose_message(self.typestore, T)
         header = self.header(stamp_ns, frame_id)
         if kind == 'transform':
-            vector = types['geometry_msgs/msg/Vector3'](x=t[0], y=t[1], z=t[2])
-            transform = types['geometry_msgs/msg/Transform'](translation=vector, rotation=quat)
+            p = pose.position
+            vector = types['geometry_msgs/msg/Vector3'](x=p.x, y=p.y, z=p.z)
+            transform = types['geometry_msgs/msg/Transform'](
+                translation=vector, rotation=pose.orientation
+            )
             msg = types[POSE_KINDS[kind]](
                 header=header, child_frame_id=child_frame_id, transform=transform
             )
         else:
-            point = types['geometry_msgs/msg/Point'](x=t[0], y=t[1], z=t[2])
-            pose = types['geometry_msgs/msg/Pose'](position=point, orientation=quat)
             if kind == 'pose':
                 msg = types[POSE_KINDS[kind]](header=header, pose=pose)
             else:

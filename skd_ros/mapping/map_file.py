@@ -27,10 +27,12 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from zstandard import ZstdError
 
-from skd_ros.cloud import CloudFormatError, create_cloud, points_from_xyz
-from skd_ros.datasets._geometry import matrix_from_pose_msg, pose_to_xyz_quat
+from skd_ros.cloud import CloudFormatError
+from skd_ros.datasets._geometry import matrix_from_pose_msg
+from skd_ros.datasets.bag_writer import header_message, pose_message
+from skd_ros.datasets.rosbag import header_stamp_ns
 from skd_ros.mapping.keyframes import Keyframe, KeypointMap, MapError
-from skd_ros.nodes.messages import descriptor_fields, descriptors_from_cloud
+from skd_ros.nodes.messages import descriptors_cloud, descriptors_from_cloud
 
 FORMAT_VERSION = '1'
 KEYFRAMES_TOPIC = '/skd_map/keyframes'
@@ -122,8 +124,8 @@ def _assemble(path: Path, meta: dict[str, str], clouds: list, poses: list) -> Ke
         )
     keypoint_map = KeypointMap(map_frame=meta['map_frame'], info=json.loads(meta['info']))
     for n, (cloud, pose) in enumerate(zip(clouds, poses, strict=True)):
-        stamp = _stamp_ns(cloud.header)
-        if stamp != _stamp_ns(pose.header):
+        stamp = header_stamp_ns(cloud)
+        if stamp != header_stamp_ns(pose):
             raise MapError(f'{path}: keyframe {n} and pose {n} have different stamps')
         try:
             xyz, score, descriptor = descriptors_from_cloud(cloud)
@@ -144,35 +146,13 @@ def _schema(writer: Writer, msgtype: str) -> int:
     return writer.register_schema(msgtype, 'ros2msg', definition.encode())
 
 
-def _header(stamp_ns: int, frame_id: str):
-    time = _TYPES.types['builtin_interfaces/msg/Time'](
-        sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9
-    )
-    return _TYPES.types['std_msgs/msg/Header'](stamp=time, frame_id=frame_id)
-
-
-def _stamp_ns(header) -> int:
-    return int(header.stamp.sec) * 10**9 + int(header.stamp.nanosec)
-
-
 def _keyframe_cloud(keyframe: Keyframe):
-    columns = {'score': keyframe.score}
-    columns.update(
-        zip(descriptor_fields(keyframe.descriptor.shape[1]), keyframe.descriptor.T, strict=True)
-    )
-    return create_cloud(
-        _header(int(keyframe.stamp_ns), keyframe.frame_id),
-        points_from_xyz(keyframe.xyz, **columns),
-        msg_type=_TYPES.types[_CLOUD],
-        field_type=_TYPES.types['sensor_msgs/msg/PointField'],
-    )
+    header = header_message(_TYPES, int(keyframe.stamp_ns), keyframe.frame_id)
+    point_field = _TYPES.types['sensor_msgs/msg/PointField']
+    return descriptors_cloud(header, keyframe.xyz, keyframe.score, keyframe.descriptor,
+                             _TYPES.types[_CLOUD], point_field)  # fmt: skip
 
 
 def _pose_msg(keyframe: Keyframe, map_frame: str):
-    types = _TYPES.types
-    t, q = pose_to_xyz_quat(keyframe.pose)
-    pose = types['geometry_msgs/msg/Pose'](
-        position=types['geometry_msgs/msg/Point'](x=t[0], y=t[1], z=t[2]),
-        orientation=types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]),
-    )
-    return types[_POSE](header=_header(int(keyframe.stamp_ns), map_frame), pose=pose)
+    header = header_message(_TYPES, int(keyframe.stamp_ns), map_frame)
+    return _TYPES.types[_POSE](header=header, pose=pose_message(_TYPES, keyframe.pose))

@@ -30,13 +30,21 @@ def keypoints_cloud(header: Any, xyz: np.ndarray, score: np.ndarray) -> Any:
 
 
 def descriptors_cloud(
-    header: Any, xyz: np.ndarray, score: np.ndarray, descriptor: np.ndarray
+    header: Any,
+    xyz: np.ndarray,
+    score: np.ndarray,
+    descriptor: np.ndarray,
+    msg_type: type | None = None,
+    field_type: type | None = None,
 ) -> Any:
-    """Pack keypoints and their descriptors as x, y, z, score, d0 .. d{D-1} (all float32)."""
+    """Pack keypoints and their descriptors as x, y, z, score, d0 .. d{D-1} (all float32).
+
+    ``msg_type`` / ``field_type``: as ``skd_ros.cloud.create_cloud`` (default: rclpy's).
+    """
     descriptor = np.asarray(descriptor, np.float32)
     columns = {'score': np.asarray(score, np.float32)}
     columns.update(zip(descriptor_fields(descriptor.shape[1]), descriptor.T, strict=True))
-    return create_cloud(header, points_from_xyz(xyz, **columns))
+    return create_cloud(header, points_from_xyz(xyz, **columns), msg_type, field_type)
 
 
 def descriptors_from_cloud(msg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
