@@ -44,7 +44,9 @@ class SimSource:
     seed: int
     negative_min_m: float = 50.0
 
-    def sampler(self, negatives: bool = True, positive_max_m: float = 5.0) -> PairSampler:
+    def sampler(
+        self, negatives: bool = True, positive_max_m: float = SamplerConfig.positive_max_m
+    ) -> PairSampler:
         """Return the endless pair stream of this source.
 
         ``negatives``: with far scans. ``positive_max_m``: the farthest positive, capped at
@@ -88,7 +90,9 @@ HELD_OUT_WORLDS = ('indoor',)
 
 
 def sim_samplers(
-    sources: str = 'streets', seed_offset: int = 0, positive_max_m: float = 5.0
+    sources: str = 'streets',
+    seed_offset: int = 0,
+    positive_max_m: float = SamplerConfig.positive_max_m,
 ) -> list[PairSampler]:
     """Return the simulated-pair streams ``SIM_SOURCES[sources]``, sampler seeds + offset."""
     if sources not in SIM_SOURCES:
@@ -100,7 +104,7 @@ def sim_samplers(
 
 
 def sim_validation_samplers(
-    sources: str = 'streets', positive_max_m: float = 5.0
+    sources: str = 'streets', positive_max_m: float = SamplerConfig.positive_max_m
 ) -> list[PairSampler]:
     """Return the same streams in other worlds (sampler seed + 1000): validation only."""
     return sim_samplers(sources, seed_offset=1000, positive_max_m=positive_max_m)

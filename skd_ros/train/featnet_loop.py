@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from skd_ros.jsonl import open_appending
 from skd_ros.nn.featnet import PRECISIONS, FeatNet, FeatNetConfig, inference_dtype
+from skd_ros.sim import SamplerConfig
 from skd_ros.train.checkpoint import load_checkpoint, save_checkpoint
 from skd_ros.train.data import (
     SIM_SOURCES,
@@ -282,7 +283,7 @@ def train_featnet(
     sim_val = None
     if rank == 0 and cfg.pair.sim_fraction > 0:
         sim_pair = replace(cfg.pair, random_yaw=True, sim_fraction=1.0)
-        reach = cache.meta['positive_max_m'] if cache is not None else 5.0  # as trained
+        reach = SamplerConfig.positive_max_m if cache is None else cache.meta['positive_max_m']
         sims_val = sim_validation_samplers(cfg.sim_sources, positive_max_m=reach)
         sim_val = TripletSampler({}, sim_pair, seed=54321, sims=sims_val).batch(cfg.val_triplets)
 
