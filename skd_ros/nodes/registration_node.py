@@ -41,6 +41,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.datasets._geometry import matrix_to_quat
+from skd_ros.datasets.rosbag import header_stamp_ns
 from skd_ros.mapping.keyframes import MapError
 from skd_ros.mapping.localise import Localiser
 from skd_ros.mapping.map_file import load_map, save_map
@@ -331,7 +332,7 @@ class RegistrationNode(ScanNode):
                 )
                 return
             step = self._chain.step(keypoints, descriptor, self._raw_cloud(msg))
-            map_pose, source = self._place(msg.header, step, keypoints, score, descriptor)
+            map_pose, source = self._place(msg, step, keypoints, score, descriptor)
             self._publish(msg.header, step, monotonic_ms() - received_ms, map_pose, source)
         except Exception as exc:  # noqa: BLE001 - the worker must survive any one scan
             self._stats.count('errors')
@@ -339,17 +340,17 @@ class RegistrationNode(ScanNode):
                 f'scan skipped: {type(exc).__name__}: {exc}', throttle_duration_sec=WARN_THROTTLE_S
             )
 
-    def _place(self, header: Header, step: Step, keypoints, score, descriptor):
+    def _place(self, msg: PointCloud2, step: Step, keypoints, score, descriptor):
         """Return the scan's map pose and its source: the mapper's, the localiser's, or none."""
+        header = msg.header
         if self._localiser is not None:
             fix = self._localiser.localise(keypoints, descriptor)
             return fix.pose, f'map ({fix.mode})'
         if self._mapper is None:
             return None, 'odometry'
         if step.ok:  # a predicted pose never makes a keyframe
-            stamp = header.stamp.sec * 10**9 + header.stamp.nanosec
-            update = self._mapper.add(stamp, header.frame_id, step.pose, keypoints, score,
-                                      descriptor)  # fmt: skip
+            update = self._mapper.add(header_stamp_ns(msg), header.frame_id, step.pose,
+                                      keypoints, score, descriptor)  # fmt: skip
             if update.loop is not None:
                 self._publish_loops(header)
                 self.get_logger().info(
