@@ -32,6 +32,7 @@ setup(
         'numpy>=1.24',
         'pyyaml>=6',
         'torch>=2.2',
+        'numba>=0.60',  # the CPU kernels (skd_ros.nn.kernels)
         'open3d>=0.18',
         'rosbags>=0.10',
         'mcap>=1.1',
@@ -43,7 +44,7 @@ setup(
         'ros': ROS_WHEELS,
         'test': ['pytest>=7', 'mcap-ros2-support>=0.5', 'ruff>=0.6'],
     },
-    zip_safe=True,
+    zip_safe=False,  # numba caches its compiled kernels beside the sources
     maintainer='skd_ros maintainers',
     maintainer_email='skd-ros@example.com',
     entry_points={

@@ -1,20 +1,25 @@
 """Benchmark skd_detector online: a 10 Hz KITTI stream over DDS, and the time to first keypoints.
 
     .venv/bin/python scripts/bench_detector_stream.py [--seconds 300] [--rate 10]
-        [--data ../shared/data/kitti00] [--startup] [--json OUT.json] [-p name:=value ...]
+        [--data ../shared/data/kitti00] [--startup] [--registration] [--json OUT.json]
+        [-p name:=value ...]
 
 A bench, not a test. The detector runs as its console script at the shipped defaults in its own
 process (input QoS reliable, as the README advises for multi-MB clouds; ``-p`` adds parameters);
 this process publishes KITTI scans 0-5 in a loop at ``--rate`` and receives ``skd/keypoints``.
 Reported: scans published / answered, processed rate, end-to-end latency percentiles (publish to
 keypoints received, same host), the detector's own counters, its CPU use (cores) and the machine's
-load. ``--startup`` first measures the time from starting the executable to the first keypoints,
-cold (after ``drop_caches`` where allowed) and then warm, while scans stream at the same rate.
+load. ``--registration`` also runs ``skd_registration`` (shipped defaults) on the detector's
+``skd/descriptors`` and reports its rate and latency (publish to ``skd/odometry`` received) and CPU
+use the same way. ``--startup`` first measures the time from starting the executable to the
+first keypoints, cold (after ``drop_caches`` where allowed) and then warm, while scans stream
+at the same rate.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -29,6 +34,7 @@ sys.path.insert(0, str(ROOT / 'test'))
 
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from ros_helpers import (  # noqa: E402
     LifecycleClient,
@@ -49,6 +55,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--rate', type=float, default=10.0, help='scans per second')
     p.add_argument('--data', type=Path, default=ROOT.parent / 'shared' / 'data' / 'kitti00')
     p.add_argument('--startup', action='store_true', help='also time cold and warm starts')
+    p.add_argument('--registration', action='store_true', help='also run skd_registration')
     p.add_argument('--json', type=Path, default=None, help='also write the results here')
     p.add_argument('-p', dest='params', action='append', default=[], help='extra name:=value')
     return p
@@ -71,12 +78,18 @@ class Stream:
         self.publisher = tester.node.create_publisher(PointCloud2, TOPIC, reliable)
         self.sent: dict[tuple[int, int], float] = {}
         self.received: dict[tuple[int, int], float] = {}
+        self.odometry: dict[tuple[int, int], float] = {}
         tester.node.create_subscription(PointCloud2, '/skd/keypoints', self._on_keypoints, 10)
+        tester.node.create_subscription(Odometry, '/skd/odometry', self._on_odometry, 10)
         self.count = 0
 
     def _on_keypoints(self, msg: PointCloud2) -> None:
         stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         self.received.setdefault(stamp, time.monotonic())
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        self.odometry.setdefault(stamp, time.monotonic())
 
     def run(self, seconds: float, stop_when_answered: bool = False) -> None:
         """Publish for ``seconds`` (or until the first answer), keeping the rate."""
@@ -93,9 +106,10 @@ class Stream:
             next_at = start + self.count * self.period
             self.tester.spin_until(lambda: False, max(0.0, next_at - time.monotonic()))
 
-    def latencies_ms(self) -> np.ndarray:
-        """End-to-end latency of every answered scan."""
-        pairs = [(t, self.sent[s]) for s, t in self.received.items() if s in self.sent]
+    def latencies_ms(self, received: dict[tuple[int, int], float] | None = None) -> np.ndarray:
+        """End-to-end latency of every answered scan (keypoints, or the ``received`` given)."""
+        received = self.received if received is None else received
+        pairs = [(t, self.sent[s]) for s, t in received.items() if s in self.sent]
         return np.array([(got - sent) * 1e3 for got, sent in pairs])
 
 
@@ -139,35 +153,56 @@ def stream_benchmark(
         diagnostics = tester.inbox(DiagnosticArray, '/diagnostics')
         stream = Stream(tester, clouds, args.rate)
         command = ['-r', f'points:={TOPIC}', *extra]
-        with node_process('skd_detector', command, 'bench_stream') as proc:
-            if not LifecycleClient(tester, 'skd_detector').wait_for('active', 180):
-                raise SystemExit('skd_detector did not become active (see build/test_logs)')
+        with contextlib.ExitStack() as nodes:
+            proc = nodes.enter_context(node_process('skd_detector', command, 'bench_stream'))
+            procs = {'detector': proc}
+            if args.registration:
+                procs['registration'] = nodes.enter_context(
+                    node_process('skd_registration', [], 'bench_stream_registration')
+                )
+            for name in ('skd_detector', 'skd_registration')[: len(procs)]:
+                if not LifecycleClient(tester, name).wait_for('active', 180):
+                    raise SystemExit(f'{name} did not become active (see build/test_logs)')
             stream.run(30.0, stop_when_answered=True)  # discovery and the first scan: not timed
-            stream.sent.clear(), stream.received.clear()
-            cpu0, load0, t0 = cpu_seconds(proc.pid), os.getloadavg(), time.monotonic()
+            stream.sent.clear(), stream.received.clear(), stream.odometry.clear()
+            cpu0 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
+            load0, t0 = os.getloadavg(), time.monotonic()
             stream.run(args.seconds)
-            cpu1, elapsed, load1 = cpu_seconds(proc.pid), time.monotonic() - t0, os.getloadavg()
+            elapsed, load1 = time.monotonic() - t0, os.getloadavg()
+            cpu1 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
             tester.spin_until(lambda: False, 5.0)  # the last answers and diagnostics
-        latency = stream.latencies_ms()
         status = [s for a in diagnostics for s in a.status if s.name.endswith('keypoints')]
         counters = {v.key: v.value for v in status[-1].values} if status else {}
-        return {
+        result = {
             'seconds': round(elapsed, 1),
             'published': len(stream.sent),
-            'answered': len(latency),
-            'processed_hz': round(len(latency) / elapsed, 2),
-            'latency_ms': {
-                q: round(float(np.percentile(latency, p)), 1)
-                for q, p in (('p50', 50), ('p90', 90), ('p99', 99), ('max', 100))
-            }
-            if len(latency)
-            else {},
-            'detector_cpu_cores': round((cpu1 - cpu0) / elapsed, 2),
+            **_rate(stream.latencies_ms(), elapsed),
+            'detector_cpu_cores': round((cpu1['detector'] - cpu0['detector']) / elapsed, 2),
             'loadavg_1min': [round(load0[0], 2), round(load1[0], 2)],
             'detector_counters': counters,
         }
+        if args.registration:
+            result['registration'] = {
+                **_rate(stream.latencies_ms(stream.odometry), elapsed),
+                'cpu_cores': round((cpu1['registration'] - cpu0['registration']) / elapsed, 2),
+            }
+        return result
     finally:
         tester.close()
+
+
+def _rate(latency: np.ndarray, elapsed: float) -> dict:
+    """Answered count, processed rate and latency percentiles of one output."""
+    return {
+        'answered': len(latency),
+        'processed_hz': round(len(latency) / elapsed, 2),
+        'latency_ms': {
+            q: round(float(np.percentile(latency, p)), 1)
+            for q, p in (('p50', 50), ('p90', 90), ('p99', 99), ('max', 100))
+        }
+        if len(latency)
+        else {},
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,12 @@
 """Time ``Pipeline.run`` on one scan: the median of N runs after a warm-up, as one JSON line.
 
-    .venv/bin/python scripts/bench_pipeline_run.py [--detector skd] [--precision auto|fp32|bf16|-]
-        [--runs 20] [--scan ../shared/data/kitti00/000000.bin]
+    .venv/bin/python scripts/bench_pipeline_run.py [--detector skd_fast] [--threads 2]
+        [--precision auto|fp32|bf16|-] [--runs 20] [--scan ../shared/data/kitti00/000000.bin]
 
-A bench, not a test. ``--precision -`` leaves the field out of the config (for code from before
+A bench, not a test. With the default detector (skd_fast) ``substages_median_ms`` times each
+step of a scan alone on the same scan (crop + voxel grid, shape features, the student's MLP,
+grid NMS, ball query, 3DFeat-Net orientation + descriptor), N runs each. ``--precision -``
+leaves the field out of the config (for code from before
 the field existed, run with ``PYTHONPATH=<that checkout>``); the JSON names the code it ran.
 """
 
@@ -20,6 +23,8 @@ import numpy as np
 import torch
 
 import skd_ros
+from skd_ros.nn.ops import grid_nms
+from skd_ros.nn.skd_fast import shape_features
 from skd_ros.pipeline import Pipeline, PipelineConfig
 
 SCAN = Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'kitti00' / '000000.bin'
@@ -28,7 +33,8 @@ SCAN = Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'kitti00' / '00
 def main(argv: list[str] | None = None) -> int:
     """Parse, time and print."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument('--detector', default='skd')
+    p.add_argument('--detector', default='skd_fast')
+    p.add_argument('--threads', type=int, default=None, help='torch threads (default: torch)')
     p.add_argument('--precision', default='auto')
     p.add_argument('--runs', type=int, default=20)
     p.add_argument('--scan', type=Path, default=SCAN)
@@ -40,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.scan.is_file():
         print(f'bench_pipeline_run: {args.scan}: no such scan', file=sys.stderr)
         return 2
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     points = np.fromfile(args.scan, np.float32).reshape(-1, 4)[:, :3]
     fields = {'detector': args.detector}
     if args.precision != '-':
@@ -70,8 +78,39 @@ def main(argv: list[str] | None = None) -> int:
         },
         'load_average': [round(load, 2), round(os.getloadavg()[0], 2)],
     }
+    if args.detector == 'skd_fast':
+        result['substages_median_ms'] = substages(pipeline, points, args.runs)
     print(json.dumps(result))
     return 0
+
+
+def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, float]:
+    """Median ms of each step of an skd_fast scan, each run alone ``runs`` times."""
+    detector, model, k = pipeline.detector, pipeline.model, pipeline.config.num_keypoints
+    cloud = torch.from_numpy(pipeline.preprocess(points)[0])
+    features = shape_features(cloud, detector.net.config.scales)
+    with torch.no_grad():
+        prob = torch.sigmoid(detector.net(features))
+    centers = cloud[grid_nms(cloud, prob, pipeline.config.nms_cell)[:k]]
+    with torch.inference_mode():
+        steps = {
+            'crop + voxel grid': lambda: pipeline.preprocess(points),
+            'shape features': lambda: shape_features(cloud, detector.net.config.scales),
+            'student MLP': lambda: detector.net(features),
+            'grid NMS': lambda: grid_nms(cloud, prob, pipeline.config.nms_cell),
+            'ball query': lambda: model._ball(cloud[None], centers[None]),
+            '3DFeat-Net': lambda: model.infer(cloud, centers, dtype=detector.dtype),
+        }
+        out = {}
+        for name, step in steps.items():
+            step()
+            times = []
+            for _ in range(runs):
+                start = time.perf_counter()
+                step()
+                times.append((time.perf_counter() - start) * 1e3)
+            out[name] = round(float(np.median(times)), 1)
+    return out
 
 
 if __name__ == '__main__':

@@ -20,8 +20,9 @@ import numpy as np
 import torch
 
 from skd_ros.detectors import available_detectors, make_detector
+from skd_ros.memory import keep_freed_memory
+from skd_ros.nn import kernels
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, PRECISIONS, FeatNet
-from skd_ros.nn.ops import voxel_downsample
 
 WEIGHTS_FIELDS = ('featnet_weights', 'skd_weights', 'skd_fast_weights')  # None: shipped
 
@@ -139,6 +140,7 @@ class Pipeline:
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = (config or PipelineConfig()).validate()
+        keep_freed_memory()  # a scan's temporaries reuse the last scan's memory
         weights = self.config.featnet_weights or DEFAULT_WEIGHTS
         self.model = FeatNet.load(weights, device=self.config.device)
         self.detector = make_detector(self.config.detector, self.config)
@@ -150,13 +152,11 @@ class Pipeline:
         if xyz.ndim != 2 or xyz.shape[1] < 3:
             raise ValueError(f'points must be an (N, >=3) array, got shape {xyz.shape}')
         xyz = xyz[:, :3].astype(np.float32, copy=False)
-        rows = np.flatnonzero(np.isfinite(xyz).all(axis=1))
-        distance = np.linalg.norm(xyz[rows], axis=1)
-        rows = rows[(distance >= self.config.min_range) & (distance <= self.config.max_range)]
-        cloud = np.ascontiguousarray(xyz[rows])
+        rows = kernels.crop(xyz, self.config.min_range, self.config.max_range)
         if len(rows) and self.config.voxel_size > 0:
-            cloud, representative = voxel_downsample(cloud, self.config.voxel_size)
-            rows = rows[representative]
+            cloud, rows = kernels.voxel_grid(xyz, rows, self.config.voxel_size)
+        else:
+            cloud = np.ascontiguousarray(xyz[rows])
         if len(rows) > self.config.max_points:
             rng = np.random.default_rng(self.config.seed)
             keep = np.sort(rng.choice(len(rows), self.config.max_points, replace=False))

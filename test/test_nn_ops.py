@@ -19,7 +19,7 @@ def _cloud(n: int, seed: int = 0, scale: float = 5.0) -> torch.Tensor:
     return torch.from_numpy(np.random.default_rng(seed).uniform(-scale, scale, (n, 3))).float()
 
 
-@pytest.mark.parametrize('backend', ['open3d', 'torch'])
+@pytest.mark.parametrize('backend', ['numba', 'torch'])
 def test_ball_query_padding_rules(backend):
     pts = torch.tensor(
         [[10.0, 0, 0], [0.5, 0, 0], [0, 0.5, 0], [-0.5, 0, 0], [20.0, 0, 0]]
@@ -44,7 +44,7 @@ def test_ball_query_is_a_random_subset_of_the_full_ball_not_the_nearest():
 def test_ball_query_backends_agree_and_ignore_input_order():
     pts = _cloud(3000)
     centers = pts[:200].unsqueeze(0) + 0.05
-    a = ball_query(pts.unsqueeze(0), centers, 1.5, 16, backend='open3d')
+    a = ball_query(pts.unsqueeze(0), centers, 1.5, 16, backend='numba')
     b = ball_query(pts.unsqueeze(0), centers, 1.5, 16, backend='torch')
     assert torch.equal(a, b)
     perm = torch.randperm(3000, generator=torch.Generator().manual_seed(1))
@@ -104,8 +104,6 @@ def test_voxel_downsample_averages_and_returns_representatives():
     np.testing.assert_allclose(v[0], pts[:3].mean(0), atol=1e-6)
     np.testing.assert_allclose(v[1], pts[3], atol=1e-6)
     assert rep.tolist() == [2, 3]  # point 2 is nearest to the first voxel's mean
-    vt, rept = voxel_downsample(torch.from_numpy(pts), 0.1)
-    assert isinstance(vt, torch.Tensor) and torch.equal(rept, torch.from_numpy(rep))
 
 
 def test_group_gathers_and_passes_gradients():
@@ -115,6 +113,20 @@ def test_group_gathers_and_passes_gradients():
     assert g.shape == (1, 2, 2, 3) and torch.equal(g[0, 1, 0], pts[0, 49])
     g.sum().backward()
     assert pts.grad[0, 49].tolist() == [2.0, 2.0, 2.0]
+
+
+def test_grid_nms_keeps_each_cells_best_and_backends_agree_on_ties():
+    xyz = torch.tensor([[0.1, 0.1, 0.1], [0.4, 0.2, 0.1], [1.2, 0.1, 0.1], [0.3, 0.3, 0.3]])
+    score = torch.tensor([0.5, 0.9, 0.7, 0.9])
+    for backend in ('numba', 'torch'):
+        # cell (0,0,0) holds 0, 1, 3: 1 and 3 tie at 0.9, the lower index wins
+        assert grid_nms(xyz, score, 1.0, backend=backend).tolist() == [1, 2]
+    rng = np.random.default_rng(0)
+    pts = torch.from_numpy(rng.uniform(-5, 5, (5000, 3))).float()
+    ties = torch.from_numpy(rng.integers(0, 5, 5000)).float()  # many equal scores
+    assert torch.equal(
+        grid_nms(pts, ties, 1.0, backend='numba'), grid_nms(pts, ties, 1.0, backend='torch')
+    )
 
 
 def test_invalid_arguments_raise():
@@ -127,15 +139,14 @@ def test_invalid_arguments_raise():
         knn(pts, pts, 2, backend='faiss')
 
 
-def test_ball_query_prefix_search_matches_dense_backend_on_mixed_density():
-    # many centres (prefix searches on) over a dense blob and a sparse halo: some balls resolve
-    # in the n/4 prefix, some in n/2, the sparse ones only in the full cloud; one is empty
+def test_ball_query_backends_agree_on_mixed_density():
+    # a dense blob (balls with more points than samples), a sparse halo (fewer: padding) and
+    # a centre far from every point (the nearest)
     rng = np.random.default_rng(3)
     dense = rng.normal(0.0, 0.5, (3000, 3))
     sparse = rng.uniform(-8.0, 8.0, (1000, 3))
     pts = torch.from_numpy(np.concatenate([dense, sparse])).float().unsqueeze(0)
     centers = torch.cat([pts[:, ::8], torch.tensor([[[50.0, 0.0, 0.0]]])], dim=1)
-    a = ball_query(pts, centers, 1.0, 32, backend='open3d')
+    a = ball_query(pts, centers, 1.0, 32, backend='numba')
     b = ball_query(pts, centers, 1.0, 32, backend='torch')
-    assert centers.shape[1] * 16 >= pts.shape[1]
     assert torch.equal(a, b)

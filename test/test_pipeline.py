@@ -203,6 +203,20 @@ def test_pipeline_end_to_end_on_a_kitti_scan(shipped_pipeline):
     assert np.abs(points[result.index] - result.xyz).max() <= 0.2 * np.sqrt(3)
 
 
+def test_preprocess_crops_and_grid_averages_as_written(untrained_weights):
+    # a far point, a non-finite row and three points of one voxel (0.2 m grid)
+    points = np.array(
+        [[1.01, 1.01, 0.01], [1.09, 1.05, 0.15], [1.05, 1.11, 0.05], [90.0, 0, 0],
+         [np.nan, 0, 0], [-3.0, 2.0, 0.5]],
+        dtype=np.float32,
+    )  # fmt: skip
+    pipeline = Pipeline(PipelineConfig(featnet_weights=untrained_weights))
+    cloud, rows = pipeline.preprocess(points)
+    assert cloud.shape == (2, 3) and rows.tolist() == [5, 2]  # x-major cell order; 2 is nearest
+    np.testing.assert_allclose(cloud[1], points[:3].mean(0), atol=1e-6)
+    np.testing.assert_allclose(cloud[0], points[5])
+
+
 def test_shipped_featnet_registers_a_yawed_kitti_pair(shipped_pipeline):
     # Pair (0, 1) with its source turned by 229 deg (yaw seed 0): an untrained network and the
     # orientation-free stage-1 checkpoint both fail here (RTE > 10 m); trained weights must not.

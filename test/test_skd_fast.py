@@ -13,6 +13,7 @@ import torch
 
 from skd_ros.detectors import make_detector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
+from skd_ros.nn.ops import grid_nms
 from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, file_sha256
 from skd_ros.nn.skd_fast import (
     DEFAULT_FAST_WEIGHTS,
@@ -54,6 +55,36 @@ def test_shape_features_tell_ground_wall_and_pole_apart():
     vertical = features[:, 2 + 10 + 2]
     ground, wall, pole = vertical[:2000].median(), vertical[2000:3000].median(), vertical[3000:]
     assert ground < 0.05 and wall > 0.2 and pole.median() > 0.5
+
+
+def test_feature_kernel_matches_the_torch_reference():
+    # the CPU kernel accumulates in float64, torch in float32: the same features except where a
+    # neighbourhood is a point or two (no spread: ratios of float noise), tolerated below
+    cloud = _scene(seed=2)
+    scales = FastConfig().scales
+    kernel = shape_features(cloud, scales, backend='numba')
+    reference = shape_features(cloud, scales, backend='torch')
+    spread = torch.stack([reference[:, 2 + 10 * i + 1] for i in range(len(scales))], 1)
+    solid = (spread > 1e-3).all(dim=1)  # every scale's neighbourhood has a spread
+    assert solid.float().mean() > 0.9
+    torch.testing.assert_close(kernel[solid], reference[solid], rtol=1e-4, atol=5e-4)
+    rows = torch.tensor([7, 2100, 3900])
+    torch.testing.assert_close(shape_features(cloud, scales, rows, backend='numba'), kernel[rows])
+
+
+def test_feature_kernel_keeps_the_shipped_students_keypoints_on_a_kitti_scan():
+    from conftest import shared_data
+
+    points = np.fromfile(shared_data('kitti00') / '000000.bin', np.float32).reshape(-1, 4)
+    pipeline = Pipeline(PipelineConfig())
+    cloud = torch.from_numpy(pipeline.preprocess(points)[0])
+    net = pipeline.detector.net
+    chosen = []
+    for backend in ('numba', 'torch'):
+        with torch.no_grad():
+            prob = torch.sigmoid(net(shape_features(cloud, net.config.scales, backend=backend)))
+        chosen.append(set(grid_nms(cloud, prob, 0.5)[:512].tolist()))
+    assert len(chosen[0] & chosen[1]) >= 0.99 * 512
 
 
 def test_shape_features_barely_change_under_a_yaw():

@@ -8,8 +8,9 @@ only (orientation and descriptor, in the pipeline's describe stage). Scoring eve
 what makes it repeatable: a random subset misses a salient structure in one scan of a pair. The
 grid keeps the K from piling up where the student scores high (near the sensor, on dense
 structure), which a scan taken far away shares least. The
-MLP's matrix products run in the pipeline's ``precision`` (bf16 where the hardware has it; the
-features stay fp32).
+student runs in fp32 whatever the pipeline's ``precision`` (which applies to the 3DFeat-Net): in
+bf16 its logits keep 8 bits, ~2000 distinct scores per scan, and the top K would be chosen by
+tie order; fp32 costs ~3 ms a scan more and gives the same keypoints on every CPU.
 """
 
 from __future__ import annotations
@@ -47,9 +48,8 @@ class SkdFastDetector(Detector):
         n = cloud.shape[0]
         if n == 0 or k <= 0:
             return empty_selection(cloud.device)
-        lower = self.dtype != torch.float32  # the pipeline's precision: bf16 where native
-        with torch.no_grad(), torch.autocast(cloud.device.type, self.dtype, enabled=lower):
-            prob = torch.sigmoid(self.net.score(cloud).float())
+        with torch.no_grad():
+            prob = torch.sigmoid(self.net.score(cloud))
         if self.config.nms_cell > 0:
             keep = grid_nms(cloud, prob, self.config.nms_cell)
         else:

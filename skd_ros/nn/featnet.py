@@ -22,7 +22,7 @@ from torch import nn
 from skd_ros.nn.ops import ball_query, group
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'featnet.pt'
-EVAL_BLOCK_CENTERS = 64  # centres per detection MLP block in eval mode (64x64x256 fp32: 4 MB)
+EVAL_BLOCK_CENTERS = 256  # centres per MLP block in eval mode: 256x64 rows per matrix product
 PRECISIONS = ('auto', 'fp32', 'bf16')
 _CPU_BF16_FLAGS = ('amx_bf16', 'avx512_bf16')  # bf16 matrix products in hardware
 

@@ -1,7 +1,8 @@
 """Point-cloud ops for 3DFeat-Net and SKD: ball query, kNN, FPS, radius NMS, voxel grid.
 
-Pure torch (CPU and CUDA), vectorised and chunked; on CPU the neighbour searches use Open3D's
-KD-tree (``open3d.core.nns``) because it is ~15x faster than a dense ``cdist`` there.
+Pure torch (CPU and CUDA), vectorised and chunked. On the CPU the ball query and the voxel grid
+run as compiled kernels (``skd_ros.nn.kernels``, the same results) and kNN uses Open3D's KD-tree
+(``open3d.core.nns``): both ~5-15x faster there than dense torch ops.
 
 Ball-query semantics (a deliberate choice): the reference takes the *first* ``num_samples`` points
 found inside the ball, so its result depends on the input order. We take the first found in a
@@ -19,8 +20,9 @@ import numpy as np
 import open3d as o3d
 import torch
 
+from skd_ros.nn import kernels
+
 _CDIST_CHUNK_ELEMENTS = 1 << 24  # distance-matrix entries per chunk on the dense path
-_PREFIX_MIN_CENTERS_RATIO = 16  # prefix searches pay off from n/16 centres (3 trees to build)
 NMS_MAX_NEIGHBORS = 50  # 3DFeat-Net's NMS: neighbours compared within the radius
 
 
@@ -49,17 +51,23 @@ def _order_rank(points: torch.Tensor) -> torch.Tensor:
     return rank
 
 
-_BACKENDS = ('auto', 'open3d', 'torch')
+KNN_BACKENDS = ('auto', 'open3d', 'torch')  # auto: Open3D's KD-tree on the CPU
+KERNEL_BACKENDS = ('auto', 'numba', 'torch')  # auto: the compiled kernel on the CPU
 
 
-def _use_open3d(backend: str, *tensors: torch.Tensor) -> bool:
-    """'auto': Open3D's KD-tree on CPU, dense chunked ``cdist`` elsewhere."""
-    if backend not in _BACKENDS:
-        raise ValueError(f'backend must be one of {_BACKENDS}, got {backend!r}')
+def _use_cpu_backend(backend: str, backends: tuple[str, ...], *tensors: torch.Tensor) -> bool:
+    """Tell whether to use the CPU backend ``backends[1]``: named, or 'auto' with CPU tensors."""
+    if backend not in backends:
+        raise ValueError(f'backend must be one of {backends}, got {backend!r}')
     on_cpu = all(t.device.type == 'cpu' for t in tensors)
-    if backend == 'open3d' and not on_cpu:
-        raise ValueError('backend open3d needs CPU tensors')
-    return backend == 'open3d' or (backend == 'auto' and on_cpu)
+    if backend == backends[1] and not on_cpu:
+        raise ValueError(f'backend {backend} needs CPU tensors')
+    return backend == backends[1] or (backend == 'auto' and on_cpu)
+
+
+def use_kernel(backend: str, *tensors: torch.Tensor) -> bool:
+    """Whether ``backend`` (one of ``KERNEL_BACKENDS``) means ``skd_ros.nn.kernels`` here."""
+    return _use_cpu_backend(backend, KERNEL_BACKENDS, *tensors)
 
 
 def _o3d(x: torch.Tensor) -> o3d.core.Tensor:
@@ -68,7 +76,7 @@ def _o3d(x: torch.Tensor) -> o3d.core.Tensor:
 
 def _knn_single(points, queries, k: int, backend: str = 'auto') -> torch.Tensor:
     """Return the indices (M,k) of the k nearest points, sorted by distance."""
-    if _use_open3d(backend, points, queries):
+    if _use_cpu_backend(backend, KNN_BACKENDS, points, queries):
         nns = o3d.core.nns.NearestNeighborSearch(_o3d(points))
         nns.knn_index()
         idx, _ = nns.knn_search(_o3d(queries), k)
@@ -99,68 +107,27 @@ def knn(
     return dist, idx
 
 
-def _ball_open3d(points, centers, radius: float, s: int, rank: torch.Tensor):
-    """Open3D path of ``_ball_single``; returns (idx (M,s) with -1 holes, in-ball counts (M,)).
-
-    The KD-trees hold the points in rank order, so a found index *is* a rank. Exact speed-up
-    for many centres: search the first n/4, then n/2 of the ranked points; a centre with >= s
-    hits in such a prefix has its s lowest-ranked in-ball points there (every point outside it
-    ranks higher), so only the sparser balls go on to the next, larger prefix.
-    """
-    n, m = points.shape[0], centers.shape[0]
-    perm = torch.empty_like(rank)
-    perm[rank] = torch.arange(n)
-    ordered, queries = _o3d(points[perm]), _o3d(centers)
-    sizes = [n // 4, n // 2, n] if m * _PREFIX_MIN_CENTERS_RATIO >= n and n // 4 >= s else [n]
-    idx = torch.full((m, s), -1, dtype=torch.int64)
-    counts = torch.zeros(m, dtype=torch.int64)
-    todo = torch.arange(m)
-    for size in sizes:
-        nns = o3d.core.nns.NearestNeighborSearch(ordered[:size])
-        nns.fixed_radius_index(radius)
-        q = queries if todo.shape[0] == m else queries[todo.numpy()]
-        found, _, splits = nns.fixed_radius_search(q, radius, sort=False)
-        found = torch.from_numpy(found.numpy()).long()
-        splits = torch.from_numpy(splits.numpy()).long()
-        cnt = splits[1:] - splits[:-1]
-        done = cnt >= s if size < n else torch.ones_like(cnt, dtype=torch.bool)
-        seg = torch.repeat_interleave(torch.arange(cnt.shape[0]), cnt)
-        keep = done[seg]
-        found, seg = found[keep], seg[keep]
-        key = seg * size + found  # unique: (centre, rank)
-        order = torch.argsort(key.int() if cnt.shape[0] * size < 2**31 else key)  # int32: faster
-        kept = torch.where(done, cnt, 0)
-        pos = torch.arange(found.shape[0]) - (torch.cumsum(kept, 0) - kept)[seg]
-        take = pos < s
-        idx[todo[seg[take]], pos[take]] = perm[found[order][take]]
-        counts[todo[done]] = cnt[done]
-        todo = todo[~done]
-        if todo.shape[0] == 0:
-            break
-    return idx, counts
-
-
 def _ball_single(points, centers, radius: float, s: int, backend: str) -> torch.Tensor:
     """First ``s`` in-ball points per centre in rank order, padded; returns idx (M,s)."""
+    if use_kernel(backend, points, centers):
+        cloud = points.detach().float().contiguous().numpy()
+        at = centers.detach().float().contiguous().numpy()
+        return torch.from_numpy(kernels.ball_query(cloud, at, radius, s))
     n, m = points.shape[0], centers.shape[0]
     rank = _order_rank(points)
-    if _use_open3d(backend, points, centers):
-        idx, counts = _ball_open3d(points, centers, radius, s, rank)
-    else:
-        chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, n))
-        parts = []
-        for start in range(0, m, chunk):
-            d = torch.cdist(centers[start : start + chunk], points)
-            key = torch.where(d <= radius, rank.to(d.dtype), torch.inf)
-            val, pos = key.topk(min(s, n), largest=False)
-            parts.append(torch.where(torch.isfinite(val), pos, -1))
-        idx = torch.cat(parts)
-        if idx.shape[1] < s:
-            idx = torch.cat([idx, idx.new_full((m, s - idx.shape[1]), -1)], dim=1)
-        counts = (idx >= 0).sum(dim=1)
-    empty = counts == 0
+    chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, n))
+    parts = []
+    for start in range(0, m, chunk):
+        d = torch.cdist(centers[start : start + chunk], points)
+        key = torch.where(d <= radius, rank.to(d.dtype), torch.inf)
+        val, pos = key.topk(min(s, n), largest=False)
+        parts.append(torch.where(torch.isfinite(val), pos, -1))
+    idx = torch.cat(parts)
+    if idx.shape[1] < s:
+        idx = torch.cat([idx, idx.new_full((m, s - idx.shape[1]), -1)], dim=1)
+    empty = (idx >= 0).sum(dim=1) == 0
     if empty.any():
-        idx[empty, 0] = _knn_single(points, centers[empty], 1, backend)[:, 0].to(idx.device)
+        idx[empty, 0] = _knn_single(points, centers[empty], 1, 'torch')[:, 0]
     return torch.where(idx >= 0, idx, idx[:, :1])
 
 
@@ -173,8 +140,8 @@ def ball_query(
 ) -> torch.Tensor:
     """Return indices (B,M,S) int64 of up to ``num_samples`` points within ``radius``.
 
-    Semantics and padding: see the module docstring; both backends give the same result.
-    Not differentiable (indices).
+    Semantics and padding: see the module docstring; both backends (``KERNEL_BACKENDS``) give
+    the same result. Not differentiable (indices).
     """
     if radius <= 0 or num_samples < 1:
         raise ValueError(f'ball_query: radius={radius} and num_samples={num_samples} must be > 0')
@@ -229,15 +196,21 @@ def radius_nms(
     return keep[torch.argsort(s[keep], descending=True, stable=True)]
 
 
-def grid_nms(xyz: torch.Tensor, score: torch.Tensor, cell: float) -> torch.Tensor:
+def grid_nms(
+    xyz: torch.Tensor, score: torch.Tensor, cell: float, backend: str = 'auto'
+) -> torch.Tensor:
     """Keep the best-scoring point of each ``cell``-sized cube of a grid (ties: lower index).
 
-    A radius-free NMS in O(N log N): keypoints end at least a cell apart on average, so K of them
-    spread over the scan instead of piling up where scores are high. Returns the kept indices
-    sorted by score, descending.
+    A radius-free NMS: keypoints end at least a cell apart on average, so K of them spread over
+    the scan instead of piling up where scores are high. Returns the kept indices sorted by
+    score, descending (ties: in lexicographic order of their cells); both backends agree.
     """
     if xyz.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=xyz.device)
+    if use_kernel(backend, xyz, score):
+        points = xyz.detach().float().contiguous().numpy()
+        scores = score.detach().contiguous().numpy()
+        return torch.from_numpy(kernels.grid_nms(points, scores, cell))
     key = torch.floor(xyz.detach() / cell).long()
     key = key - key.min(dim=0).values
     size = key.max(dim=0).values + 1
@@ -251,33 +224,14 @@ def grid_nms(xyz: torch.Tensor, score: torch.Tensor, cell: float) -> torch.Tenso
     return best[torch.argsort(score[best], descending=True, stable=True)]
 
 
-def voxel_downsample(points, voxel: float):
-    """Grid-average ``points`` (N,3), numpy or tensor, on a ``voxel`` grid.
+def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Grid-average ``points`` (N,3) float32 on a ``voxel`` grid: 3DFeat-Net's test preprocessing.
 
-    This is 3DFeat-Net's test preprocessing. Returns (averaged points (V,3), index (V,) of the
-    input point nearest each average), so callers can map results back to the input.
-
-    Output keeps the input type; voxels come in lexicographic order of their grid cell.
+    Returns (averaged points (V,3) float32, index (V,) of the input point nearest each average,
+    ties to the lower index), so callers can map results back to the input. Voxels come in
+    lexicographic order of their grid cell.
     """
     if voxel <= 0:
         raise ValueError(f'voxel_downsample: voxel={voxel} must be > 0')
-    is_numpy = isinstance(points, np.ndarray)
-    p = torch.from_numpy(np.ascontiguousarray(points)) if is_numpy else points
-    cell = torch.floor(p.detach().double() / voxel).long()
-    cell = cell - cell.min(dim=0).values
-    ext = cell.max(dim=0).values + 1
-    key = (cell[:, 0] * ext[1] + cell[:, 1]) * ext[2] + cell[:, 2]  # 1-D key: fast unique
-    _, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
-    v = counts.shape[0]
-    sums = torch.zeros(v, 3, dtype=torch.float64, device=p.device)
-    sums.index_add_(0, inverse, p.detach().double())
-    mean = sums / counts.unsqueeze(1)
-    d = (p.detach().double() - mean[inverse]).square().sum(1)
-    dmin = torch.full((v,), torch.inf, dtype=torch.float64, device=p.device)
-    dmin = dmin.scatter_reduce(0, inverse, d, reduce='amin')
-    ids = torch.arange(p.shape[0], device=p.device)
-    cand = torch.where(d == dmin[inverse], ids, p.shape[0])
-    rep = torch.full((v,), p.shape[0], dtype=torch.int64, device=p.device)
-    rep = rep.scatter_reduce(0, inverse, cand, reduce='amin')
-    mean = mean.to(p.dtype)
-    return (mean.numpy(), rep.numpy()) if is_numpy else (mean, rep)
+    points = np.asarray(points, dtype=np.float32)
+    return kernels.voxel_grid(points, np.arange(len(points)), voxel)

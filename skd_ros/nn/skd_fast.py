@@ -16,13 +16,17 @@ from __future__ import annotations
 
 import math
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
+from skd_ros.nn import kernels
 from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
+from skd_ros.nn.ops import use_kernel
 from skd_ros.nn.skd import file_sha256
 
 DEFAULT_FAST_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'skd_fast.pt'
@@ -48,18 +52,46 @@ class FastConfig:
 
 
 def shape_features(
-    cloud: torch.Tensor, scales: tuple[float, ...], rows: torch.Tensor | None = None
+    cloud: torch.Tensor,
+    scales: tuple[float, ...],
+    rows: torch.Tensor | None = None,
+    backend: str = 'auto',
 ) -> torch.Tensor:
     """Features (M, 2 + 10 len(scales)) float32 of the points ``rows`` of ``cloud`` (N,3).
 
     ``rows`` None: every point. The cell moments are summed over all points; only the rows
-    asked for are interpolated.
+    asked for are interpolated. On the CPU the kernel ``skd_ros.nn.kernels.local_shape``
+    computes them (the same values to float rounding, ~5x faster); elsewhere torch.
     """
     cloud = cloud.float()
     at = cloud if rows is None else cloud[rows]
     parts = [at.norm(dim=1, keepdim=True).log1p(), at[:, 2:3]]
-    parts += [_local_shape(cloud, at, h) for h in scales]
+    if use_kernel(backend, cloud):  # backend: one of ops.KERNEL_BACKENDS
+        parts += _local_shapes_cpu(cloud, rows, scales)
+    else:
+        parts += [_local_shape(cloud, at, h) for h in scales]
     return torch.cat(parts, dim=1)
+
+
+def _local_shapes_cpu(
+    cloud: torch.Tensor, rows: torch.Tensor | None, scales: tuple[float, ...]
+) -> list[torch.Tensor]:
+    """``kernels.local_shape`` at every scale, the scales on up to torch's thread count.
+
+    The kernel releases the GIL, so the scales run side by side in threads.
+    """
+    points = cloud.detach().contiguous().numpy()
+    index = np.arange(len(points)) if rows is None else rows.cpu().numpy().astype(np.int64)
+    outs = [np.empty((len(index), SCALE_FEATURES), np.float32) for _ in scales]
+    workers = min(len(scales), torch.get_num_threads())
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        jobs = [
+            pool.submit(kernels.local_shape, points, index, h, out)
+            for h, out in zip(scales, outs, strict=True)
+        ]
+        for job in jobs:
+            job.result()
+    return [torch.from_numpy(out) for out in outs]
 
 
 def _cell_key(cell: torch.Tensor) -> torch.Tensor:

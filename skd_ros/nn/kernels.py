@@ -1,0 +1,416 @@
+"""Compiled CPU kernels (numba) for the per-point loops of a scan: a pass or two, no temporaries.
+
+The torch versions of the same operations (``skd_ros.nn.skd_fast``, ``skd_ros.nn.ops``) run on
+any device and stay the reference; on the CPU these kernels give the same results (to float
+rounding: they accumulate in float64) several times faster, because a scan's work there is
+dominated by memory passes and per-op overhead, not arithmetic. Cells are grouped by hashing
+(O(N)), never by sorting the points. Each kernel is compiled once per machine (``cache=True``:
+under ``__pycache__``, or numba's user cache where the package is read-only) and runs
+single-threaded, safe from any thread; ``local_shape`` releases the GIL so that callers can run
+its scales side by side.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_KEY_BASE = 1 << 20  # cells per axis in a packed key
+_HALF = _KEY_BASE // 2  # a cloud may span up to this many cells per axis (262 km at 0.5 m)
+_JIT = {'cache': True, 'error_model': 'numpy'}  # numpy's float errors: no division checks
+
+
+@numba.njit(inline='always', **_JIT)
+def _pack(cx: int, cy: int, cz: int) -> int:
+    """One int64 per cell, in lexicographic order of (cx, cy, cz) in [-_HALF, _HALF)."""
+    return ((cx + _HALF) * _KEY_BASE + (cy + _HALF)) * _KEY_BASE + (cz + _HALF)
+
+
+@numba.njit(**_JIT)
+def _scaled(points: np.ndarray, edge: float) -> np.ndarray:
+    """``points / edge`` in float32, as torch divides a float32 cloud (so: the same cells)."""
+    e = np.float32(edge)
+    grid = np.empty((points.shape[0], 3), np.float32)
+    for i in range(points.shape[0]):
+        for k in range(3):
+            grid[i, k] = np.float32(points[i, k]) / e
+    return grid
+
+
+@numba.njit(**_JIT)
+def _cells(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return cells (N,3) of points in cell units relative to the lowest, keys (N,), lowest (3,).
+
+    Raises ValueError when the cloud spans too many cells for a key.
+    """
+    n = grid.shape[0]
+    cell = np.empty((n, 3), np.int64)
+    low = np.zeros(3, np.int64)
+    for k in range(3):
+        lo, hi = 0, 0
+        for i in range(n):
+            c = math.floor(grid[i, k])
+            cell[i, k] = c
+            lo, hi = (c, c) if i == 0 else (min(lo, c), max(hi, c))
+        if hi - lo >= _HALF - 1:
+            raise ValueError('the cloud spans too many grid cells (> 524286 on an axis)')
+        low[k] = lo
+        for i in range(n):
+            cell[i, k] -= lo
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        key[i] = _pack(cell[i, 0], cell[i, 1], cell[i, 2])
+    return cell, key, low
+
+
+@numba.njit(**_JIT)
+def _group(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return group ids (N,) of equal ``key`` values (>= 0), the keys (G,) and a hash table.
+
+    Groups are numbered by first appearance; the open-addressing table maps key -> id (``_find``).
+    """
+    n = key.shape[0]
+    bits = 1
+    while (1 << bits) < 2 * n:
+        bits += 1
+    mask = (1 << bits) - 1
+    slot_key = np.full(1 << bits, -1, np.int64)
+    slot_id = np.empty(1 << bits, np.int64)
+    group = np.empty(n, np.int64)
+    keys = np.empty(n, np.int64)
+    g = 0
+    for j in range(n):
+        s = _slot(key[j], bits)
+        while slot_key[s] != -1 and slot_key[s] != key[j]:
+            s = (s + 1) & mask
+        if slot_key[s] == -1:
+            slot_key[s], slot_id[s] = key[j], g
+            keys[g] = key[j]
+            g += 1
+        group[j] = slot_id[s]
+    return group, keys[:g], slot_key, slot_id
+
+
+@numba.njit(inline='always', **_JIT)
+def _slot(key: int, bits: int) -> int:
+    """Fibonacci hashing: the top ``bits`` bits of key * 2^64 / golden ratio."""
+    return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits))
+
+
+@numba.njit(inline='always', **_JIT)
+def _find(slot_key: np.ndarray, slot_id: np.ndarray, bits: int, key: int) -> int:
+    """Return the id of ``key`` in a ``_group`` hash table of 2^``bits`` slots; -1 if absent."""
+    mask = slot_key.shape[0] - 1
+    s = _slot(key, bits)
+    while slot_key[s] != -1:
+        if slot_key[s] == key:
+            return slot_id[s]
+        s = (s + 1) & mask
+    return -1
+
+
+@numba.njit(**_JIT)
+def _buckets(label: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return each label's rows, a counting sort: label c's are members[start[c]:start[c+1]]."""
+    start = np.zeros(count + 1, np.int64)
+    for i in range(label.shape[0]):
+        start[label[i] + 1] += 1
+    for c in range(count):
+        start[c + 1] += start[c]
+    members = np.empty(label.shape[0], np.int64)
+    fill = start[:count].copy()
+    for i in range(label.shape[0]):
+        members[fill[label[i]]] = i
+        fill[label[i]] += 1
+    return start, members
+
+
+@numba.njit(inline='always', **_JIT)
+def _bits(table: np.ndarray) -> int:
+    return int(np.log2(table.shape[0]))
+
+
+@numba.njit(nogil=True, **_JIT)
+def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarray) -> None:
+    """Write ``skd_fast``'s 10 shape features of scale ``edge`` at ``cloud[rows]`` into ``out``.
+
+    The quantities of ``skd_ros.nn.skd_fast._local_shape``: point moments summed per cell
+    (about the cell centre, in cell units), interpolated trilinearly at each point from the 8
+    cells around it, then the count, spread, shape ratios and eigenvalues of that neighbourhood.
+    Points that share a base cell (the first of their 8) share its 8 shifted cell moments.
+    """
+    grid = _scaled(cloud, edge)
+    cell, key, low = _cells(grid)  # cells relative to ``low``
+    group, keys, slot_key, slot_id = _group(key)
+    sums = np.zeros((keys.shape[0], 10))
+    for i in range(grid.shape[0]):
+        a = grid[i, 0] - (cell[i, 0] + low[0]) - 0.5
+        b = grid[i, 1] - (cell[i, 1] + low[1]) - 0.5
+        c = grid[i, 2] - (cell[i, 2] + low[2]) - 0.5
+        s = sums[group[i]]
+        s[0] += 1.0
+        s[1] += a
+        s[2] += b
+        s[3] += c
+        s[4] += a * a
+        s[5] += a * b
+        s[6] += a * c
+        s[7] += b * b
+        s[8] += b * c
+        s[9] += c * c
+    # each point's base cell is its own cell or the one below on each axis (an octant bit)
+    m = rows.shape[0]
+    frac = np.empty((m, 3))
+    base_of = np.empty(m, np.int64)
+    base_id = np.full(keys.shape[0] * 8, -1, np.int64)
+    base_key = np.empty(m, np.int64)
+    bases = 0
+    half = np.float32(0.5)
+    for j in range(m):
+        i = rows[j]
+        octant = 0
+        for k in range(3):
+            p = np.float32(grid[i, k] - half)
+            frac[j, k] = p - math.floor(p)
+            octant = octant * 2 + (math.floor(p) < cell[i, k] + low[k])
+        slot = group[i] * 8 + octant
+        if base_id[slot] < 0:
+            base_id[slot] = bases
+            bx, by, bz = octant >> 2, (octant >> 1) & 1, octant & 1
+            base_key[bases] = _pack(cell[i, 0] - bx, cell[i, 1] - by, cell[i, 2] - bz)
+            bases += 1
+        base_of[j] = base_id[slot]
+    # the points grouped by base: each base's 8 shifted cells are computed once and used while
+    # they are in cache
+    start, members = _buckets(base_of, bases)
+    bits = _bits(slot_key)
+    v = np.empty((8, 10))
+    acc = np.empty(10)
+    for t in range(bases):
+        for corner in range(8):  # the corner cell's moments about the base's centre (0/1 away)
+            cx, cy, cz = corner >> 2, (corner >> 1) & 1, corner & 1
+            corner_key = base_key[t] + (cx * _KEY_BASE + cy) * _KEY_BASE + cz
+            g = _find(slot_key, slot_id, bits, corner_key)
+            if g < 0:
+                v[corner, :] = 0.0
+                continue
+            s = sums[g]
+            v[corner, 0] = s[0]
+            v[corner, 1] = s[1] + s[0] * cx
+            v[corner, 2] = s[2] + s[0] * cy
+            v[corner, 3] = s[3] + s[0] * cz
+            v[corner, 4] = s[4] + (2 * s[1] + s[0] * cx) * cx
+            v[corner, 5] = s[5] + s[1] * cy + s[2] * cx + s[0] * cx * cy
+            v[corner, 6] = s[6] + s[1] * cz + s[3] * cx + s[0] * cx * cz
+            v[corner, 7] = s[7] + (2 * s[2] + s[0] * cy) * cy
+            v[corner, 8] = s[8] + s[2] * cz + s[3] * cy + s[0] * cy * cz
+            v[corner, 9] = s[9] + (2 * s[3] + s[0] * cz) * cz
+        for r in range(start[t], start[t + 1]):
+            j = members[r]
+            fx, fy, fz = frac[j, 0], frac[j, 1], frac[j, 2]
+            acc[:] = 0.0
+            for corner in range(8):
+                w = (fx if corner >> 2 else 1.0 - fx) * (fy if (corner >> 1) & 1 else 1.0 - fy)
+                w *= fz if corner & 1 else 1.0 - fz
+                for k in range(10):
+                    acc[k] += w * v[corner, k]
+            _shape_row(acc, fx, fy, fz, out, j)
+
+
+@numba.njit(inline='always', **_JIT)
+def _shape_row(acc, fx, fy, fz, out, m) -> None:
+    """Write row ``m`` of ``out``: the 10 features of a neighbourhood's moments ``acc``.
+
+    The moments are about the base cell's centre; the point lies at ``f`` from that centre.
+    """
+    count = max(acc[0], 1e-6)
+    inv = 1.0 / count
+    mx, my, mz = acc[1] * inv, acc[2] * inv, acc[3] * inv
+    xx = max(acc[4] * inv - mx * mx, 0.0)
+    xy = acc[5] * inv - mx * my
+    xz = acc[6] * inv - mx * mz
+    yy = max(acc[7] * inv - my * my, 0.0)
+    yz = acc[8] * inv - my * mz
+    zz = max(acc[9] * inv - mz * mz, 0.0)
+    trace = max(xx + yy + zz, 1e-9)
+    # ascending eigenvalues of the symmetric 3x3 covariance, closed form (Smith 1961)
+    q = (xx + yy + zz) / 3
+    off = xy * xy + xz * xz + yz * yz
+    p = max(math.sqrt(((xx - q) ** 2 + (yy - q) ** 2 + (zz - q) ** 2 + 2 * off) / 6), 1e-12)
+    a, d, f = (xx - q) / p, (yy - q) / p, (zz - q) / p
+    b, c, e = xy / p, xz / p, yz / p
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    phi = math.acos(min(max(det / 2, -1.0), 1.0)) / 3
+    largest = q + 2 * p * math.cos(phi)
+    smallest = q + 2 * p * math.cos(phi + 2 * math.pi / 3)
+    middle = 3 * q - largest - smallest
+    out[m, 0] = math.log1p(count)
+    out[m, 1] = 12 * trace  # ~1 for points spread uniformly
+    out[m, 2] = zz / trace
+    out[m, 3] = 2 * math.sqrt(((xx - yy) / 2) ** 2 + xy * xy) / trace
+    out[m, 4] = math.sqrt(xz * xz + yz * yz) / trace
+    out[m, 5] = max(smallest, 0.0) / trace
+    out[m, 6] = max(middle, 0.0) / trace
+    out[m, 7] = max(largest, 0.0) / trace
+    out[m, 8] = fz - mz  # the point's height above the neighbourhood mean
+    out[m, 9] = math.sqrt((mx - fx) ** 2 + (my - fy) ** 2)
+
+
+@numba.njit(**_JIT)
+def order_keys(points: np.ndarray) -> np.ndarray:
+    """Keys (N,) int64 whose ascending order is ``skd_ros.nn.ops._order_rank``'s order.
+
+    A hash of the 1 mm-quantised coordinates, then the row: the same integer arithmetic as
+    the torch version (wrapping int64 products, arithmetic shifts).
+    """
+    key = np.empty(points.shape[0], np.int64)
+    for i in range(points.shape[0]):
+        q0 = np.int64(np.rint(np.float64(points[i, 0]) * 1000.0))
+        q1 = np.int64(np.rint(np.float64(points[i, 1]) * 1000.0))
+        q2 = np.int64(np.rint(np.float64(points[i, 2]) * 1000.0))
+        h = (q0 * np.int64(73856093)) ^ (q1 * np.int64(19349663)) ^ (q2 * np.int64(83492791))
+        h = (h ^ (h >> 17)) * np.int64(0x2545F491)
+        h = (h ^ (h >> 13)) & np.int64(0x7FFFFFFF)
+        key[i] = h * np.int64(1 << 31) + i
+    return key
+
+
+@numba.njit(**_JIT)
+def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, s: int) -> np.ndarray:
+    """Return ``skd_ros.nn.ops.ball_query``'s idx (M,s) int64 for one cloud.
+
+    The first ``s`` points within ``radius`` of each centre in ``order_keys`` order, padded with
+    the first found (none found: the nearest point). The points are bucketed on a ``radius``
+    grid, so each centre scans its 27 cells only.
+    """
+    n, m = points.shape[0], centers.shape[0]
+    rank = order_keys(points)
+    cell, key, low = _cells(_scaled(points, radius))
+    group, keys, slot_key, slot_id = _group(key)
+    start, members = _buckets(group, keys.shape[0])  # cell c: members[start[c]:start[c + 1]]
+    bits = _bits(slot_key)
+    r2 = np.float32(radius) * np.float32(radius)
+    centre_cells = _scaled(centers, radius)
+    idx = np.empty((m, s), np.int64)
+    found = np.empty(n, np.int64)
+    found_rank = np.empty(n, np.int64)
+    for j in range(m):
+        x, y, z = centers[j, 0], centers[j, 1], centers[j, 2]
+        c0 = np.empty(3, np.int64)
+        for k in range(3):
+            c0[k] = math.floor(centre_cells[j, k]) - low[k]
+        count = 0
+        inside = abs(c0[0]) < _HALF - 1 and abs(c0[1]) < _HALF - 1 and abs(c0[2]) < _HALF - 1
+        for d in range(27 if inside else 0):
+            c = _find(
+                slot_key,
+                slot_id,
+                bits,
+                _pack(c0[0] + d // 9 - 1, c0[1] + (d // 3) % 3 - 1, c0[2] + d % 3 - 1),
+            )
+            if c < 0:
+                continue
+            for t in range(start[c], start[c + 1]):
+                i = members[t]
+                dx = np.float32(points[i, 0] - x)
+                dy = np.float32(points[i, 1] - y)
+                dz = np.float32(points[i, 2] - z)
+                if dx * dx + dy * dy + dz * dz <= r2:
+                    found[count] = i
+                    found_rank[count] = rank[i]
+                    count += 1
+        if count == 0:
+            idx[j, :] = _nearest(points, x, y, z)
+            continue
+        keep = np.argsort(found_rank[:count])[:s]
+        for k in range(s):
+            idx[j, k] = found[keep[k]] if k < keep.shape[0] else found[keep[0]]
+    return idx
+
+
+@numba.njit(**_JIT)
+def _nearest(points: np.ndarray, x: float, y: float, z: float) -> int:
+    """Return the row of the point nearest (x, y, z) (ties: the lower row)."""
+    best, best_d = 0, np.inf
+    for i in range(points.shape[0]):
+        d = (points[i, 0] - x) ** 2 + (points[i, 1] - y) ** 2 + (points[i, 2] - z) ** 2
+        if d < best_d:
+            best, best_d = i, d
+    return best
+
+
+@numba.njit(**_JIT)
+def grid_nms(points: np.ndarray, score: np.ndarray, edge: float) -> np.ndarray:
+    """Return ``skd_ros.nn.ops.grid_nms``: each ``edge`` cube's best-scoring point, best first.
+
+    Ties: the lower index within a cube; in lexicographic order of their cubes in the output.
+    """
+    _, key, _ = _cells(_scaled(points, edge))
+    group, keys, _, _ = _group(key)
+    best = np.full(keys.shape[0], -1, np.int64)
+    for i in range(points.shape[0]):
+        b = best[group[i]]
+        if b < 0 or score[i] > score[b]:
+            best[group[i]] = i
+    by_cell = best[np.argsort(keys)]
+    order = np.argsort(-score[by_cell], kind='mergesort')  # stable: ties stay in cell order
+    return by_cell[order]
+
+
+@numba.njit(**_JIT)
+def crop(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Return the rows (K,) int64 of finite points (N,>=3) within [min_range, max_range] m."""
+    rows = np.empty(points.shape[0], np.int64)
+    k = 0
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+            r = math.sqrt(x * x + y * y + z * z)
+            if min_range <= r <= max_range:
+                rows[k] = i
+                k += 1
+    return rows[:k]
+
+
+@numba.njit(**_JIT)
+def voxel_grid(
+    points: np.ndarray, rows: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Grid-average the points ``points[rows]`` on a ``voxel`` grid (``ops.voxel_downsample``).
+
+    Returns (averages (V,3) float32 in lexicographic order of their cells, the row of
+    ``points`` nearest each average (V,) int64, ties to the lower row; ``rows`` ascending).
+    The cells and sums are float64, as 3DFeat-Net's preprocessing in torch computed them.
+    """
+    k = rows.shape[0]
+    grid = np.empty((k, 3))
+    for j in range(k):
+        for a in range(3):
+            grid[j, a] = np.float64(points[rows[j], a]) / voxel
+    _, key, _ = _cells(grid)
+    group, keys, _, _ = _group(key)
+    v = keys.shape[0]
+    position = np.empty(v, np.int64)  # a group's place in lexicographic order of the cells
+    position[np.argsort(keys)] = np.arange(v)
+    sums = np.zeros((v, 4))
+    for j in range(k):
+        g = position[group[j]]
+        for a in range(3):
+            sums[g, a] += points[rows[j], a]
+        sums[g, 3] += 1.0
+    mean = np.empty((v, 3))
+    for g in range(v):
+        for a in range(3):
+            mean[g, a] = sums[g, a] / sums[g, 3]
+    best = np.full(v, np.inf)
+    nearest = np.empty(v, np.int64)
+    for j in range(k):  # rows ascend: the first at the least distance is the lower row
+        g = position[group[j]]
+        d = 0.0
+        for a in range(3):
+            d += (points[rows[j], a] - mean[g, a]) ** 2
+        if d < best[g]:
+            best[g], nearest[g] = d, rows[j]
+    return mean.astype(np.float32), nearest
