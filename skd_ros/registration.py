@@ -23,8 +23,9 @@ RANSAC follows the reference scripts (Kovesi's ``ransac.m`` with ``ransacfitRt.m
 threshold, the best model is the last one with the most inliers (``>=``), the adaptive trial count
 ``N = log(1 - p) / log(1 - w^3)`` is recomputed from the best inlier fraction ``w`` after every
 trial, clamped to ``[min_iterations, max_iterations]``, and a final least-squares fit on the best
-model's inliers. Hypotheses are drawn up front and evaluated in batches, so the result does not
-depend on the batch size; ``iterations`` is exactly the trial at which the sequential loop stops.
+model's inliers. Hypotheses are drawn up front and evaluated in batches (a compiled kernel,
+``skd_ros.nn.kernels.ransac_hypotheses``), so the result does not depend on the batch size;
+``iterations`` is exactly the trial at which the sequential loop stops.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+
+from skd_ros.nn import kernels
 
 SAMPLE_SIZE = 3
 SOLVERS = ('ransac', 'kiss_matcher')
@@ -275,9 +278,9 @@ def ransac(
     best_count, best_rt, stop = -1, None, config.max_iterations
     for first in range(0, config.max_iterations, config.batch_size):
         idx = triples[first : first + config.batch_size]
-        rotation, translation = kabsch(source[idx], target[idx])
-        moved = source @ np.swapaxes(rotation, 1, 2) + translation[:, None]
-        counts = (np.square(moved - target).sum(axis=2) < threshold_sq).sum(axis=1)
+        counts, rotation, translation = kernels.ransac_hypotheses(
+            source, target, idx, threshold_sq
+        )
         # Sequential emulation: running best -> trial count needed after each trial.
         running_best = np.maximum.accumulate(np.maximum(counts, best_count))
         needed = ransac_trials_needed(

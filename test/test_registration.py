@@ -5,9 +5,11 @@ import math
 import numpy as np
 import pytest
 
+from skd_ros.nn import kernels
 from skd_ros.registration import (
     AcceptanceConfig,
     RansacConfig,
+    _sample_triples,
     accept,
     cloud_overlap,
     kabsch,
@@ -58,6 +60,18 @@ def test_kabsch_batched_and_never_a_reflection():
     rotation, _ = kabsch(source, mirrored)
     assert rotation.shape == (5, 3, 3)
     np.testing.assert_allclose(np.linalg.det(rotation), 1.0, atol=1e-10)
+
+
+def test_ransac_hypotheses_kernel_matches_kabsch_and_counts():
+    source, target, _ = _correspondences(300, 0.5)
+    triples = _sample_triples(np.random.default_rng(1), 300, 400)
+    counts, rotation, translation = kernels.ransac_hypotheses(source, target, triples, 1.0)
+    ref_rotation, ref_translation = kabsch(source[triples], target[triples])
+    np.testing.assert_allclose(rotation, ref_rotation, atol=1e-9)
+    np.testing.assert_allclose(translation, ref_translation, atol=1e-8)
+    moved = source @ np.swapaxes(ref_rotation, 1, 2) + ref_translation[:, None]
+    ref_counts = (np.square(moved - target).sum(axis=2) < 1.0).sum(axis=1)
+    assert np.array_equal(counts, ref_counts) and counts.max() > 100  # the true model was drawn
 
 
 def test_ransac_recovers_transform_with_70_percent_outliers():

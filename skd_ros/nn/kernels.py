@@ -6,8 +6,8 @@ rounding: they accumulate in float64) several times faster, because a scan's wor
 dominated by memory passes and per-op overhead, not arithmetic. Cells are grouped by hashing
 (O(N)), never by sorting the points. Each kernel is compiled once per machine (``cache=True``:
 under ``__pycache__``, or numba's user cache where the package is read-only) and runs
-single-threaded, safe from any thread; ``local_shape`` releases the GIL so that callers can run
-its scales side by side.
+single-threaded and without the GIL: safe from any thread, a node's executor keeps running
+beside it, and callers can run independent calls side by side (``skd_fast``'s scales).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 
 _KEY_BASE = 1 << 20  # cells per axis in a packed key
 _HALF = _KEY_BASE // 2  # a cloud may span up to this many cells per axis (262 km at 0.5 m)
-_JIT = {'cache': True, 'error_model': 'numpy'}  # numpy's float errors: no division checks
+_JIT = {'cache': True, 'error_model': 'numpy', 'nogil': True}  # no division checks, no GIL
 
 
 @numba.njit(inline='always', **_JIT)
@@ -132,7 +132,7 @@ def _bits(table: np.ndarray) -> int:
     return int(np.log2(table.shape[0]))
 
 
-@numba.njit(nogil=True, **_JIT)
+@numba.njit(**_JIT)
 def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarray) -> None:
     """Write ``skd_fast``'s 10 shape features of scale ``edge`` at ``cloud[rows]`` into ``out``.
 
@@ -187,7 +187,7 @@ def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarra
     start, members = _buckets(base_of, bases)
     bits = _bits(slot_key)
     v = np.empty((8, 10))
-    acc = np.empty(10)
+    moments = np.zeros((m, 10))  # of each point's neighbourhood, about its base cell's centre
     for t in range(bases):
         for corner in range(8):  # the corner cell's moments about the base's centre (0/1 away)
             cx, cy, cz = corner >> 2, (corner >> 1) & 1, corner & 1
@@ -210,52 +210,60 @@ def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarra
         for r in range(start[t], start[t + 1]):
             j = members[r]
             fx, fy, fz = frac[j, 0], frac[j, 1], frac[j, 2]
-            acc[:] = 0.0
             for corner in range(8):
                 w = (fx if corner >> 2 else 1.0 - fx) * (fy if (corner >> 1) & 1 else 1.0 - fy)
                 w *= fz if corner & 1 else 1.0 - fz
                 for k in range(10):
-                    acc[k] += w * v[corner, k]
-            _shape_row(acc, fx, fy, fz, out, j)
+                    moments[j, k] += w * v[corner, k]
+    _shape_features(moments, frac, out)
 
 
-@numba.njit(inline='always', **_JIT)
-def _shape_row(acc, fx, fy, fz, out, m) -> None:
-    """Write row ``m`` of ``out``: the 10 features of a neighbourhood's moments ``acc``.
+@numba.njit(**_JIT)
+def _shape_features(moments: np.ndarray, frac: np.ndarray, out: np.ndarray) -> None:
+    """Write the 10 features (M,10) of neighbourhood ``moments`` (M,10) into ``out``.
 
-    The moments are about the base cell's centre; the point lies at ``f`` from that centre.
+    The moments are about each point's base cell centre, the point at ``frac`` (M,3) from it.
+    Two loops: the arithmetic (which the compiler vectorises), then the transcendental calls.
     """
-    count = max(acc[0], 1e-6)
-    inv = 1.0 / count
-    mx, my, mz = acc[1] * inv, acc[2] * inv, acc[3] * inv
-    xx = max(acc[4] * inv - mx * mx, 0.0)
-    xy = acc[5] * inv - mx * my
-    xz = acc[6] * inv - mx * mz
-    yy = max(acc[7] * inv - my * my, 0.0)
-    yz = acc[8] * inv - my * mz
-    zz = max(acc[9] * inv - mz * mz, 0.0)
-    trace = max(xx + yy + zz, 1e-9)
-    # ascending eigenvalues of the symmetric 3x3 covariance, closed form (Smith 1961)
-    q = (xx + yy + zz) / 3
-    off = xy * xy + xz * xz + yz * yz
-    p = max(math.sqrt(((xx - q) ** 2 + (yy - q) ** 2 + (zz - q) ** 2 + 2 * off) / 6), 1e-12)
-    a, d, f = (xx - q) / p, (yy - q) / p, (zz - q) / p
-    b, c, e = xy / p, xz / p, yz / p
-    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
-    phi = math.acos(min(max(det / 2, -1.0), 1.0)) / 3
-    largest = q + 2 * p * math.cos(phi)
-    smallest = q + 2 * p * math.cos(phi + 2 * math.pi / 3)
-    middle = 3 * q - largest - smallest
-    out[m, 0] = math.log1p(count)
-    out[m, 1] = 12 * trace  # ~1 for points spread uniformly
-    out[m, 2] = zz / trace
-    out[m, 3] = 2 * math.sqrt(((xx - yy) / 2) ** 2 + xy * xy) / trace
-    out[m, 4] = math.sqrt(xz * xz + yz * yz) / trace
-    out[m, 5] = max(smallest, 0.0) / trace
-    out[m, 6] = max(middle, 0.0) / trace
-    out[m, 7] = max(largest, 0.0) / trace
-    out[m, 8] = fz - mz  # the point's height above the neighbourhood mean
-    out[m, 9] = math.sqrt((mx - fx) ** 2 + (my - fy) ** 2)
+    m = moments.shape[0]
+    q, p, r, trace = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for j in range(m):
+        inv = 1.0 / max(moments[j, 0], 1e-6)
+        mx, my, mz = moments[j, 1] * inv, moments[j, 2] * inv, moments[j, 3] * inv
+        xx = max(moments[j, 4] * inv - mx * mx, 0.0)
+        xy = moments[j, 5] * inv - mx * my
+        xz = moments[j, 6] * inv - mx * mz
+        yy = max(moments[j, 7] * inv - my * my, 0.0)
+        yz = moments[j, 8] * inv - my * mz
+        zz = max(moments[j, 9] * inv - mz * mz, 0.0)
+        t = max(xx + yy + zz, 1e-9)
+        inv_t = 1.0 / t
+        # the covariance's eigenvalues in closed form (Smith 1961): q + 2 p cos(phi + k 2pi/3)
+        mean = (xx + yy + zz) / 3
+        spread = ((xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2) / 6
+        scale = max(math.sqrt(spread + (xy * xy + xz * xz + yz * yz) / 3), 1e-12)
+        inv_p = 1.0 / scale
+        a, d, f = (xx - mean) * inv_p, (yy - mean) * inv_p, (zz - mean) * inv_p
+        b, c, e = xy * inv_p, xz * inv_p, yz * inv_p
+        det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+        q[j], p[j], r[j], trace[j] = mean, scale, min(max(det / 2, -1.0), 1.0), t
+        out[j, 1] = 12 * t  # ~1 for points spread uniformly
+        out[j, 2] = zz * inv_t
+        out[j, 3] = 2 * math.sqrt(((xx - yy) / 2) ** 2 + xy * xy) * inv_t
+        out[j, 4] = math.sqrt(xz * xz + yz * yz) * inv_t
+        out[j, 8] = frac[j, 2] - mz  # the point's height above the neighbourhood mean
+        out[j, 9] = math.sqrt((mx - frac[j, 0]) ** 2 + (my - frac[j, 1]) ** 2)
+    half_root3 = math.sqrt(3.0) / 2
+    for j in range(m):
+        cos = math.cos(math.acos(r[j]) / 3)
+        sin = math.sqrt(max(1.0 - cos * cos, 0.0))  # phi in [0, pi/3]: sin >= 0
+        largest = q[j] + 2 * p[j] * cos
+        smallest = q[j] + 2 * p[j] * (-0.5 * cos - half_root3 * sin)  # cos(phi + 2pi/3)
+        middle = 3 * q[j] - largest - smallest
+        out[j, 0] = math.log1p(max(moments[j, 0], 1e-6))
+        out[j, 5] = max(smallest, 0.0) / trace[j]
+        out[j, 6] = max(middle, 0.0) / trace[j]
+        out[j, 7] = max(largest, 0.0) / trace[j]
 
 
 @numba.njit(**_JIT)
@@ -414,3 +422,130 @@ def voxel_grid(
         if d < best[g]:
             best[g], nearest[g] = d, rows[j]
     return mean.astype(np.float32), nearest
+
+
+@numba.njit(**_JIT)
+def ransac_hypotheses(
+    source: np.ndarray, target: np.ndarray, triples: np.ndarray, threshold_sq: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RANSAC's 3-point hypotheses and their inlier counts, for ``skd_ros.registration.ransac``.
+
+    For each triple (T,3) of correspondences ``source[i] <-> target[i]`` (N,3) float64: the
+    least-squares rotation (T,3,3) and translation (T,3) of its three pairs (Horn's quaternion
+    method, the same proper rotation as Kabsch's SVD with its reflection fix), and the number of
+    correspondences it brings within ``sqrt(threshold_sq)`` (strictly).
+    """
+    t_count = triples.shape[0]
+    rotations = np.empty((t_count, 3, 3))
+    translations = np.empty((t_count, 3))
+    counts = np.zeros(t_count, np.int64)
+    cov = np.empty((3, 3))
+    quad = np.empty((4, 4))
+    vectors = np.empty((4, 4))
+    for h in range(t_count):
+        s_mean, t_mean = np.zeros(3), np.zeros(3)
+        for k in range(3):
+            for a in range(3):
+                s_mean[a] += source[triples[h, k], a] / 3
+                t_mean[a] += target[triples[h, k], a] / 3
+        cov[:] = 0.0
+        for k in range(3):
+            for a in range(3):
+                for b in range(3):
+                    cov[a, b] += (source[triples[h, k], a] - s_mean[a]) * (
+                        target[triples[h, k], b] - t_mean[b]
+                    )
+        _horn_rotation(cov, quad, vectors, rotations[h])
+        r = rotations[h]
+        for a in range(3):
+            translations[h, a] = t_mean[a] - (
+                r[a, 0] * s_mean[0] + r[a, 1] * s_mean[1] + r[a, 2] * s_mean[2]
+            )
+        count = 0
+        for i in range(source.shape[0]):
+            d2 = 0.0
+            for a in range(3):
+                moved = (
+                    r[a, 0] * source[i, 0]
+                    + r[a, 1] * source[i, 1]
+                    + r[a, 2] * source[i, 2]
+                    + translations[h, a]
+                )
+                d2 += (moved - target[i, a]) ** 2
+            count += d2 < threshold_sq
+        counts[h] = count
+    return counts, rotations, translations
+
+
+@numba.njit(inline='always', **_JIT)
+def _horn_rotation(
+    cov: np.ndarray, quad: np.ndarray, vectors: np.ndarray, rotation: np.ndarray
+) -> None:
+    """Write the rotation maximising trace(R cov) (``cov`` = sum s t^T) into ``rotation``.
+
+    Horn (1987): the unit quaternion is the top eigenvector of a symmetric 4x4 matrix of
+    ``cov``, found by cyclic Jacobi rotations (``quad`` and ``vectors``: scratch).
+    """
+    sxx, sxy, sxz = cov[0, 0], cov[0, 1], cov[0, 2]
+    syx, syy, syz = cov[1, 0], cov[1, 1], cov[1, 2]
+    szx, szy, szz = cov[2, 0], cov[2, 1], cov[2, 2]
+    quad[0, 0], quad[0, 1], quad[0, 2], quad[0, 3] = (
+        sxx + syy + szz,
+        syz - szy,
+        szx - sxz,
+        sxy - syx,
+    )
+    quad[1, 1], quad[1, 2], quad[1, 3] = sxx - syy - szz, sxy + syx, szx + sxz
+    quad[2, 2], quad[2, 3] = -sxx + syy - szz, syz + szy
+    quad[3, 3] = -sxx - syy + szz
+    for a in range(4):
+        for b in range(a):
+            quad[a, b] = quad[b, a]
+    vectors[:] = 0.0
+    for a in range(4):
+        vectors[a, a] = 1.0
+    scale = 0.0
+    for a in range(4):
+        for b in range(4):
+            scale += quad[a, b] ** 2
+    for _ in range(50):
+        off = 0.0
+        for a in range(4):
+            for b in range(a + 1, 4):
+                off += quad[a, b] ** 2
+        if off <= 1e-30 * scale:
+            break
+        for p in range(3):
+            for q in range(p + 1, 4):
+                if quad[p, q] == 0.0:
+                    continue
+                theta = (quad[q, q] - quad[p, p]) / (2 * quad[p, q])
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1))
+                t = t if theta >= 0 else -t
+                c = 1.0 / math.sqrt(t * t + 1)
+                s = t * c
+                for k in range(4):  # columns p, q of quad, then rows p, q
+                    kp, kq = quad[k, p], quad[k, q]
+                    quad[k, p], quad[k, q] = c * kp - s * kq, s * kp + c * kq
+                for k in range(4):
+                    pk, qk = quad[p, k], quad[q, k]
+                    quad[p, k], quad[q, k] = c * pk - s * qk, s * pk + c * qk
+                for k in range(4):
+                    vp, vq = vectors[k, p], vectors[k, q]
+                    vectors[k, p], vectors[k, q] = c * vp - s * vq, s * vp + c * vq
+    top = 0
+    for a in range(1, 4):
+        if quad[a, a] > quad[top, top]:
+            top = a
+    w, x, y, z = vectors[0, top], vectors[1, top], vectors[2, top], vectors[3, top]
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    rotation[0, 0] = w * w + x * x - y * y - z * z
+    rotation[0, 1] = 2 * (x * y - w * z)
+    rotation[0, 2] = 2 * (x * z + w * y)
+    rotation[1, 0] = 2 * (x * y + w * z)
+    rotation[1, 1] = w * w - x * x + y * y - z * z
+    rotation[1, 2] = 2 * (y * z - w * x)
+    rotation[2, 0] = 2 * (x * z - w * y)
+    rotation[2, 1] = 2 * (y * z + w * x)
+    rotation[2, 2] = w * w - x * x - y * y + z * z
