@@ -33,6 +33,7 @@ setup(
         'pyyaml>=6',
         'torch>=2.2',
         'numba>=0.60',  # the CPU kernels (skd_ros.nn.kernels)
+        'threadpoolctl>=3.1',  # the nodes keep numpy's BLAS to one thread
         'open3d>=0.18',
         'rosbags>=0.10',
         'mcap>=1.1',

@@ -29,6 +29,7 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Header
+from threadpoolctl import threadpool_limits
 
 SIGNAL_POLL_S = 0.2
 RELIABILITY = {
@@ -251,6 +252,9 @@ def spin(node_class: Callable[[], LifecycleNode], args: Sequence[str] | None = N
     rclpy shuts down. The node class defines the ``autostart`` parameter and a ``finalized`` flag
     (set by its ``on_shutdown``), so the shutdown transition runs exactly once.
     """
+    # numpy's BLAS threads spin between calls: on tiny matrices they only burn the cores the
+    # pipeline and DDS need (the registration node used 1.1 cores at 10 Hz, 0.15 with one)
+    threadpool_limits(limits=1, user_api='blas')
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
