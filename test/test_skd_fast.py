@@ -87,6 +87,15 @@ def test_feature_kernel_keeps_the_shipped_students_keypoints_on_a_kitti_scan():
     assert len(chosen[0] & chosen[1]) >= 0.99 * 512
 
 
+def test_student_inference_path_gives_the_training_paths_logits():
+    net = SkdFastNet(FastConfig(hidden=32))
+    net.fit_standardisation(torch.randn(500, net.config.feature_dim))
+    features = torch.randn(300, net.config.feature_dim)
+    reference = net.mlp((features - net.feature_mean) / net.feature_std).squeeze(-1)
+    with torch.no_grad():  # the fused oneDNN path where the CPU has it
+        torch.testing.assert_close(net(features), reference, rtol=1e-5, atol=1e-6)
+
+
 def test_shape_features_barely_change_under_a_yaw():
     cloud = _scene(seed=1)
     c, s = math.cos(0.7), math.sin(0.7)
