@@ -21,8 +21,8 @@ import torch
 
 from skd_ros.detectors import available_detectors, make_detector
 from skd_ros.memory import keep_freed_memory
-from skd_ros.nn import kernels
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, PRECISIONS, FeatNet
+from skd_ros.nn.ops import crop, voxel_downsample
 
 WEIGHTS_FIELDS = ('featnet_weights', 'skd_weights', 'skd_fast_weights')  # None: shipped
 
@@ -152,9 +152,9 @@ class Pipeline:
         if xyz.ndim != 2 or xyz.shape[1] < 3:
             raise ValueError(f'points must be an (N, >=3) array, got shape {xyz.shape}')
         xyz = xyz[:, :3].astype(np.float32, copy=False)
-        rows = kernels.crop(xyz, self.config.min_range, self.config.max_range)
+        rows = crop(xyz, self.config.min_range, self.config.max_range)
         if len(rows) and self.config.voxel_size > 0:
-            cloud, rows = kernels.voxel_grid(xyz, rows, self.config.voxel_size)
+            cloud, rows = voxel_downsample(xyz, self.config.voxel_size, rows)
         else:
             cloud = np.ascontiguousarray(xyz[rows])
         if len(rows) > self.config.max_points:

@@ -252,6 +252,21 @@ def _sample_triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
     return np.stack([a, b, c], axis=1)
 
 
+def _hypotheses(
+    source: np.ndarray, target: np.ndarray, triples: np.ndarray, threshold_sq: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inlier counts (T,), rotations (T,3,3), translations (T,3) of 3-point hypotheses (T,3).
+
+    The compiled kernel where numba is installed, else the same in numpy (batched Kabsch).
+    """
+    if kernels.AVAILABLE:
+        return kernels.ransac_hypotheses(source, target, triples, threshold_sq)
+    rotation, translation = kabsch(source[triples], target[triples])
+    moved = source @ np.swapaxes(rotation, 1, 2) + translation[:, None]
+    counts = (np.square(moved - target).sum(axis=2) < threshold_sq).sum(axis=1)
+    return counts, rotation, translation
+
+
 def ransac(
     source: np.ndarray, target: np.ndarray, config: RansacConfig | None = None
 ) -> RegistrationResult:
@@ -278,9 +293,7 @@ def ransac(
     best_count, best_rt, stop = -1, None, config.max_iterations
     for first in range(0, config.max_iterations, config.batch_size):
         idx = triples[first : first + config.batch_size]
-        counts, rotation, translation = kernels.ransac_hypotheses(
-            source, target, idx, threshold_sq
-        )
+        counts, rotation, translation = _hypotheses(source, target, idx, threshold_sq)
         # Sequential emulation: running best -> trial count needed after each trial.
         running_best = np.maximum.accumulate(np.maximum(counts, best_count))
         needed = ransac_trials_needed(

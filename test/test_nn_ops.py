@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 import torch
 
+from skd_ros.nn import kernels
 from skd_ros.nn.ops import (
     ball_query,
+    crop,
     farthest_point_sampling,
     grid_nms,
     group,
@@ -104,6 +106,19 @@ def test_voxel_downsample_averages_and_returns_representatives():
     np.testing.assert_allclose(v[0], pts[:3].mean(0), atol=1e-6)
     np.testing.assert_allclose(v[1], pts[3], atol=1e-6)
     assert rep.tolist() == [2, 3]  # point 2 is nearest to the first voxel's mean
+
+
+def test_crop_and_voxel_grid_kernels_match_their_numpy_and_torch_paths(monkeypatch):
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-60, 60, (20000, 3)).astype(np.float32)
+    pts[::97] = np.nan
+    compiled = crop(pts, 2.0, 50.0), voxel_downsample(pts, 0.5, crop(pts, 2.0, 50.0))
+    monkeypatch.setattr(kernels, 'AVAILABLE', False)  # as where numba is not installed
+    rows = crop(pts, 2.0, 50.0)
+    assert np.array_equal(rows, compiled[0]) and 0 < len(rows) < len(pts)
+    cloud, nearest = voxel_downsample(pts, 0.5, rows)
+    np.testing.assert_allclose(cloud, compiled[1][0], atol=1e-6)
+    assert np.array_equal(nearest, compiled[1][1])
 
 
 def test_group_gathers_and_passes_gradients():

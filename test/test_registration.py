@@ -74,6 +74,16 @@ def test_ransac_hypotheses_kernel_matches_kabsch_and_counts():
     assert np.array_equal(counts, ref_counts) and counts.max() > 100  # the true model was drawn
 
 
+def test_ransac_without_the_kernel_gives_the_same_pose(monkeypatch):
+    source, target, _ = _correspondences(300, 0.6)
+    compiled = ransac(source, target, RansacConfig(seed=5))
+    monkeypatch.setattr(kernels, 'AVAILABLE', False)  # as where numba is not installed
+    numpy_only = ransac(source, target, RansacConfig(seed=5))
+    assert numpy_only.iterations == compiled.iterations
+    assert np.array_equal(numpy_only.inliers, compiled.inliers)
+    np.testing.assert_allclose(numpy_only.transform, compiled.transform, atol=1e-9)
+
+
 def test_ransac_recovers_transform_with_70_percent_outliers():
     source, target, outliers = _correspondences(400, 0.7)
     result = ransac(source, target, RansacConfig(seed=3))

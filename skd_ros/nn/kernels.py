@@ -12,23 +12,47 @@ beside it, and callers can run independent calls side by side (``skd_fast``'s sc
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 
-import numba
 import numpy as np
+
+try:
+    import numba
+except ImportError:  # an image with CUDA torch only: the torch paths run, these kernels do not
+    numba = None
+
+AVAILABLE = numba is not None  # False: ``skd_ros.nn.ops`` takes its torch/numpy paths
 
 _KEY_BASE = 1 << 20  # cells per axis in a packed key
 _HALF = _KEY_BASE // 2  # a cloud may span up to this many cells per axis (262 km at 0.5 m)
 _JIT = {'cache': True, 'error_model': 'numpy', 'nogil': True}  # no division checks, no GIL
 
 
-@numba.njit(inline='always', **_JIT)
+def _compiled(inline: bool = False) -> Callable:
+    """Return ``numba.njit`` with this module's options (without numba: a stub that says so)."""
+    if numba is None:
+        return _unavailable
+    return numba.njit(inline='always', **_JIT) if inline else numba.njit(**_JIT)
+
+
+def _unavailable(function: Callable) -> Callable:
+    @functools.wraps(function)
+    def missing(*args, **kwargs):
+        name = function.__name__
+        raise RuntimeError(f'skd_ros.nn.kernels.{name} needs numba (pip install numba)')
+
+    return missing
+
+
+@_compiled(inline=True)
 def _pack(cx: int, cy: int, cz: int) -> int:
     """One int64 per cell, in lexicographic order of (cx, cy, cz) in [-_HALF, _HALF)."""
     return ((cx + _HALF) * _KEY_BASE + (cy + _HALF)) * _KEY_BASE + (cz + _HALF)
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def _scaled(points: np.ndarray, edge: float) -> np.ndarray:
     """``points / edge`` in float32, as torch divides a float32 cloud (so: the same cells)."""
     e = np.float32(edge)
@@ -39,7 +63,7 @@ def _scaled(points: np.ndarray, edge: float) -> np.ndarray:
     return grid
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def _cells(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return cells (N,3) of points in cell units relative to the lowest, keys (N,), lowest (3,).
 
@@ -65,7 +89,7 @@ def _cells(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cell, key, low
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def _group(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return group ids (N,) of equal ``key`` values (>= 0), the keys (G,) and a hash table.
 
@@ -93,13 +117,13 @@ def _group(key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     return group, keys[:g], slot_key, slot_id
 
 
-@numba.njit(inline='always', **_JIT)
+@_compiled(inline=True)
 def _slot(key: int, bits: int) -> int:
     """Fibonacci hashing: the top ``bits`` bits of key * 2^64 / golden ratio."""
     return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits))
 
 
-@numba.njit(inline='always', **_JIT)
+@_compiled(inline=True)
 def _find(slot_key: np.ndarray, slot_id: np.ndarray, bits: int, key: int) -> int:
     """Return the id of ``key`` in a ``_group`` hash table of 2^``bits`` slots; -1 if absent."""
     mask = slot_key.shape[0] - 1
@@ -111,7 +135,7 @@ def _find(slot_key: np.ndarray, slot_id: np.ndarray, bits: int, key: int) -> int
     return -1
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def _buckets(label: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     """Return each label's rows, a counting sort: label c's are members[start[c]:start[c+1]]."""
     start = np.zeros(count + 1, np.int64)
@@ -127,12 +151,12 @@ def _buckets(label: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     return start, members
 
 
-@numba.njit(inline='always', **_JIT)
+@_compiled(inline=True)
 def _bits(table: np.ndarray) -> int:
     return int(np.log2(table.shape[0]))
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarray) -> None:
     """Write ``skd_fast``'s 10 shape features of scale ``edge`` at ``cloud[rows]`` into ``out``.
 
@@ -218,7 +242,7 @@ def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarra
     _shape_features(moments, frac, out)
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def _shape_features(moments: np.ndarray, frac: np.ndarray, out: np.ndarray) -> None:
     """Write the 10 features (M,10) of neighbourhood ``moments`` (M,10) into ``out``.
 
@@ -266,7 +290,7 @@ def _shape_features(moments: np.ndarray, frac: np.ndarray, out: np.ndarray) -> N
         out[j, 7] = max(largest, 0.0) / trace[j]
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def order_keys(points: np.ndarray) -> np.ndarray:
     """Keys (N,) int64 whose ascending order is ``skd_ros.nn.ops._order_rank``'s order.
 
@@ -285,7 +309,7 @@ def order_keys(points: np.ndarray) -> np.ndarray:
     return key
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, s: int) -> np.ndarray:
     """Return ``skd_ros.nn.ops.ball_query``'s idx (M,s) int64 for one cloud.
 
@@ -338,7 +362,7 @@ def ball_query(points: np.ndarray, centers: np.ndarray, radius: float, s: int) -
     return idx
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def _nearest(points: np.ndarray, x: float, y: float, z: float) -> int:
     """Return the row of the point nearest (x, y, z) (ties: the lower row)."""
     best, best_d = 0, np.inf
@@ -349,7 +373,7 @@ def _nearest(points: np.ndarray, x: float, y: float, z: float) -> int:
     return best
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def grid_nms(points: np.ndarray, score: np.ndarray, edge: float) -> np.ndarray:
     """Return ``skd_ros.nn.ops.grid_nms``: each ``edge`` cube's best-scoring point, best first.
 
@@ -367,7 +391,7 @@ def grid_nms(points: np.ndarray, score: np.ndarray, edge: float) -> np.ndarray:
     return by_cell[order]
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def crop(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
     """Return the rows (K,) int64 of finite points (N,>=3) within [min_range, max_range] m."""
     rows = np.empty(points.shape[0], np.int64)
@@ -382,7 +406,7 @@ def crop(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
     return rows[:k]
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def voxel_grid(
     points: np.ndarray, rows: np.ndarray, voxel: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -424,7 +448,7 @@ def voxel_grid(
     return mean.astype(np.float32), nearest
 
 
-@numba.njit(**_JIT)
+@_compiled()
 def ransac_hypotheses(
     source: np.ndarray, target: np.ndarray, triples: np.ndarray, threshold_sq: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -477,7 +501,7 @@ def ransac_hypotheses(
     return counts, rotations, translations
 
 
-@numba.njit(inline='always', **_JIT)
+@_compiled(inline=True)
 def _horn_rotation(
     cov: np.ndarray, quad: np.ndarray, vectors: np.ndarray, rotation: np.ndarray
 ) -> None:

@@ -66,7 +66,12 @@ def _use_cpu_backend(backend: str, backends: tuple[str, ...], *tensors: torch.Te
 
 
 def use_kernel(backend: str, *tensors: torch.Tensor) -> bool:
-    """Whether ``backend`` (one of ``KERNEL_BACKENDS``) means ``skd_ros.nn.kernels`` here."""
+    """Whether ``backend`` (one of ``KERNEL_BACKENDS``) means ``skd_ros.nn.kernels`` here.
+
+    'auto' takes the kernels for CPU tensors where numba is installed (``kernels.AVAILABLE``).
+    """
+    if backend == 'auto' and not kernels.AVAILABLE:
+        return False
     return _use_cpu_backend(backend, KERNEL_BACKENDS, *tensors)
 
 
@@ -224,14 +229,53 @@ def grid_nms(
     return best[torch.argsort(score[best], descending=True, stable=True)]
 
 
-def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Grid-average ``points`` (N,3) float32 on a ``voxel`` grid: 3DFeat-Net's test preprocessing.
+def crop(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Return the rows (K,) int64 of finite points (N,>=3) within [min_range, max_range] m."""
+    if kernels.AVAILABLE:
+        return kernels.crop(points, min_range, max_range)
+    finite = np.flatnonzero(np.isfinite(points[:, :3]).all(axis=1))
+    distance = np.linalg.norm(points[finite, :3], axis=1)
+    return finite[(distance >= min_range) & (distance <= max_range)]
 
-    Returns (averaged points (V,3) float32, index (V,) of the input point nearest each average,
-    ties to the lower index), so callers can map results back to the input. Voxels come in
-    lexicographic order of their grid cell.
+
+def voxel_downsample(
+    points: np.ndarray, voxel: float, rows: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Grid-average ``points[rows]`` ((N,3) float32; all rows if None) on a ``voxel`` grid.
+
+    3DFeat-Net's test preprocessing. Returns (averaged points (V,3) float32, the row of
+    ``points`` nearest each average (V,), ties to the lower row), so callers can map results
+    back to the input. Voxels come in lexicographic order of their grid cell. The kernel
+    ``kernels.voxel_grid`` where numba is installed, else ``_voxel_downsample_torch``: the same.
     """
     if voxel <= 0:
         raise ValueError(f'voxel_downsample: voxel={voxel} must be > 0')
     points = np.asarray(points, dtype=np.float32)
-    return kernels.voxel_grid(points, np.arange(len(points)), voxel)
+    rows = np.arange(len(points)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if kernels.AVAILABLE:
+        return kernels.voxel_grid(points, rows, voxel)
+    mean, nearest = _voxel_downsample_torch(torch.from_numpy(points[rows, :3]), voxel)
+    return mean.numpy(), rows[nearest.numpy()]
+
+
+def _voxel_downsample_torch(
+    points: torch.Tensor, voxel: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return ``voxel_downsample``'s averages and nearest indices of (N,3), in torch."""
+    p = points.detach().double()
+    cell = torch.floor(p / voxel).long()
+    cell = cell - cell.min(dim=0).values
+    ext = cell.max(dim=0).values + 1
+    key = (cell[:, 0] * ext[1] + cell[:, 1]) * ext[2] + cell[:, 2]  # lexicographic 1-D key
+    _, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    v = counts.shape[0]
+    mean = torch.zeros(v, 3, dtype=torch.float64).index_add_(0, inverse, p) / counts[:, None]
+    d = (p - mean[inverse]).square().sum(1)
+    dmin = torch.full((v,), torch.inf, dtype=torch.float64).scatter_reduce(
+        0, inverse, d, reduce='amin'
+    )
+    candidate = torch.where(d == dmin[inverse], torch.arange(len(p)), len(p))
+    nearest = torch.full((v,), len(p), dtype=torch.int64).scatter_reduce(
+        0, inverse, candidate, reduce='amin'
+    )
+    return mean.to(points.dtype), nearest
