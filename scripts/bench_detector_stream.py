@@ -166,9 +166,10 @@ def stream_benchmark(
             stream.run(30.0, stop_when_answered=True)  # discovery and the first scan: not timed
             stream.sent.clear(), stream.received.clear(), stream.odometry.clear()
             cpu0 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
-            load0, t0 = os.getloadavg(), time.monotonic()
+            load0, t0, own0 = os.getloadavg(), time.monotonic(), time.process_time()
             stream.run(args.seconds)
             elapsed, load1 = time.monotonic() - t0, os.getloadavg()
+            own = time.process_time() - own0
             cpu1 = {k: cpu_seconds(p.pid) for k, p in procs.items()}
             tester.spin_until(lambda: False, 5.0)  # the last answers and diagnostics
         status = [s for a in diagnostics for s in a.status if s.name.endswith('keypoints')]
@@ -178,6 +179,8 @@ def stream_benchmark(
             'published': len(stream.sent),
             **_rate(stream.latencies_ms(), elapsed),
             'detector_cpu_cores': round((cpu1['detector'] - cpu0['detector']) / elapsed, 2),
+            'publisher_cpu_cores': round(own / elapsed, 2),  # this process: publish + receive
+            'answered_per_30s': _per_window(stream.received.values(), t0, elapsed, 30.0),
             'loadavg_1min': [round(load0[0], 2), round(load1[0], 2)],
             'detector_counters': counters,
         }
@@ -189,6 +192,12 @@ def stream_benchmark(
         return result
     finally:
         tester.close()
+
+
+def _per_window(times, start: float, elapsed: float, window: float) -> list[int]:
+    """Answers received in each ``window`` s of the stream (a steady rate or where it fell)."""
+    counts = np.histogram(list(times), bins=np.arange(start, start + elapsed + window, window))
+    return [int(c) for c in counts[0]]
 
 
 def _rate(latency: np.ndarray, elapsed: float) -> dict:

@@ -2,10 +2,13 @@
 
     .venv/bin/python scripts/bench_pipeline_run.py [--detector skd_fast] [--threads 2]
         [--precision auto|fp32|bf16|-] [--runs 20] [--scan ../shared/data/kitti00/000000.bin]
+        [--paced-seconds 300 --rate 10]
 
 A bench, not a test. With the default detector (skd_fast) ``substages_median_ms`` times each
 step of a scan alone on the same scan (crop + voxel grid, shape features, the student's MLP,
-grid NMS, ball query, 3DFeat-Net orientation + descriptor), N runs each. ``--precision -``
+grid NMS, ball query, 3DFeat-Net orientation + descriptor), N runs each. ``--paced-seconds``
+then runs the scan at ``--rate`` Hz for that long and reports the median per 30 s window
+(whether a long stream slows the pipeline itself). ``--precision -``
 leaves the field out of the config (for code from before
 the field existed, run with ``PYTHONPATH=<that checkout>``); the JSON names the code it ran.
 """
@@ -39,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--runs', type=int, default=20)
     p.add_argument('--scan', type=Path, default=SCAN)
     p.add_argument('--num-candidates', type=int, default=None)
+    p.add_argument('--paced-seconds', type=float, default=0.0)
+    p.add_argument('--rate', type=float, default=10.0, help='Hz, with --paced-seconds')
     p.add_argument('--featnet-weights', default=None, help='default: shipped')
     p.add_argument('--skd-weights', default=None, help='default: shipped')
     p.add_argument('--skd-fast-weights', default=None, help='default: shipped')
@@ -80,8 +85,24 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.detector == 'skd_fast':
         result['substages_median_ms'] = substages(pipeline, points, args.runs)
+    if args.paced_seconds > 0:
+        result['paced_median_ms_per_30s'] = paced(pipeline, points, args.paced_seconds, args.rate)
     print(json.dumps(result))
     return 0
+
+
+def paced(pipeline: Pipeline, points: np.ndarray, seconds: float, rate: float) -> list[float]:
+    """Median ms of ``Pipeline.run`` per 30 s window, one run every 1 / ``rate`` s."""
+    start, times, n = time.monotonic(), [], 0
+    while time.monotonic() - start < seconds:
+        begin = time.perf_counter()
+        pipeline.run(points)
+        times.append((time.monotonic() - start, (time.perf_counter() - begin) * 1e3))
+        n += 1
+        time.sleep(max(0.0, start + n / rate - time.monotonic()))
+    window = np.array([t // 30 for t, _ in times])
+    ms = np.array([m for _, m in times])
+    return [round(float(np.median(ms[window == w])), 1) for w in np.unique(window)]
 
 
 def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, float]:
