@@ -8,8 +8,9 @@
 Per detector and precision: the median ``Pipeline.run`` time over ``--repeats`` runs of each scan
 after a warm-up (stage timings synchronise CUDA), and the throughput of back-to-back runs. Open3D
 is only needed on the CPU paths (neighbour search, ISS, FPFH): where it is missing, a stand-in
-module lets the CUDA paths import; nothing here calls it. ``--device cpu`` runs the same on the
-CPU (how this script is checked without a GPU).
+module lets the CUDA paths import; nothing here calls it. Without numba the CPU kernels step
+aside (``skd_ros.nn.kernels.AVAILABLE``) and the torch/numpy paths run: the same results.
+``--device cpu`` runs the same on the CPU (how this script is checked without a GPU).
 """
 
 from __future__ import annotations
