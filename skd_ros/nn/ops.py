@@ -75,8 +75,13 @@ def use_kernel(backend: str, *tensors: torch.Tensor) -> bool:
     return _use_cpu_backend(backend, KERNEL_BACKENDS, *tensors)
 
 
+def _float32_array(x: torch.Tensor) -> np.ndarray:
+    """Return a CPU tensor's values as a contiguous float32 numpy array (for Open3D, kernels)."""
+    return x.detach().contiguous().float().numpy()
+
+
 def _o3d(x: torch.Tensor) -> o3d.core.Tensor:
-    return o3d.core.Tensor(x.detach().contiguous().float().numpy())
+    return o3d.core.Tensor(_float32_array(x))
 
 
 def _knn_single(points, queries, k: int, backend: str = 'auto') -> torch.Tensor:
@@ -115,9 +120,8 @@ def knn(
 def _ball_single(points, centers, radius: float, s: int, backend: str) -> torch.Tensor:
     """First ``s`` in-ball points per centre in rank order, padded; returns idx (M,s)."""
     if use_kernel(backend, points, centers):
-        cloud = points.detach().float().contiguous().numpy()
-        at = centers.detach().float().contiguous().numpy()
-        return torch.from_numpy(kernels.ball_query(cloud, at, radius, s))
+        idx = kernels.ball_query(_float32_array(points), _float32_array(centers), radius, s)
+        return torch.from_numpy(idx)
     n, m = points.shape[0], centers.shape[0]
     rank = _order_rank(points)
     chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, n))
@@ -213,9 +217,8 @@ def grid_nms(
     if xyz.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=xyz.device)
     if use_kernel(backend, xyz, score):
-        points = xyz.detach().float().contiguous().numpy()
-        scores = score.detach().contiguous().numpy()
-        return torch.from_numpy(kernels.grid_nms(points, scores, cell))
+        keep = kernels.grid_nms(_float32_array(xyz), score.detach().contiguous().numpy(), cell)
+        return torch.from_numpy(keep)
     key = torch.floor(xyz.detach() / cell).long()
     key = key - key.min(dim=0).values
     size = key.max(dim=0).values + 1
