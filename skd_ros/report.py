@@ -9,7 +9,7 @@ Field-tool references that are not a detector + descriptor of ours (``results['r
 KISS-Matcher) get registration and time rows only: matching score and repeatability are not
 defined for them, and the tables say so.
 
-Odometry (``skd_ros.odometry_eval``): ``odometry_markdown`` and ``plot_trajectories``.
+Odometry (``skd_ros.odometry_evaluation``): ``odometry_markdown`` and ``plot_trajectories``.
 """
 
 from __future__ import annotations
@@ -207,7 +207,7 @@ def write_report(results: dict, run: str | Path, title: str = 'skd_replay result
 
 
 def odometry_markdown(results: dict, title: str = 'odometry') -> str:
-    """Render an odometry evaluation (``skd_ros.odometry_eval``): one row per method."""
+    """Render an odometry evaluation (``skd_ros.odometry_evaluation``): one row per method."""
     lines = [
         f'# {title}',
         '',

@@ -18,7 +18,7 @@ from skd_ros.registration import kiss_matcher_solve, register, to_matrix, transf
 from skd_ros.tools.odometry_eval import main as odometry_main
 from skd_ros.tools.replay import main as replay_main
 from skd_ros.tools.simulate import main as simulate_main
-from skd_ros.trajectory import ate, kitti_drift, rpe, trajectory_errors
+from skd_ros.trajectory_errors import ate, kitti_drift, rpe, trajectory_errors
 
 rng = np.random.default_rng(0)
 WORLD = rng.uniform(-30, 30, (300, 3))

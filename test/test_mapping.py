@@ -18,7 +18,7 @@ from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import Pipeline
 from skd_ros.registration import pose_errors
 from skd_ros.sim import Sequence, SequenceConfig
-from skd_ros.trajectory import ate
+from skd_ros.trajectory_errors import ate
 
 WORLD = dict(sensor='vlp16', world='construction', rig='handheld', world_seed=27101,
              rate_hz=1.0, pose_frame='world')  # fmt: skip

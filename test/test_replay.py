@@ -13,7 +13,7 @@ from skd_ros.metrics import matching_errors, matching_score, repeatability
 from skd_ros.nodes.messages import descriptors_from_cloud
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.registration import RansacConfig, pose_errors, register
-from skd_ros.replay import ReplayConfig, build_pairs, pairs_from_poses, parse_pair_mode
+from skd_ros.replay_run import ReplayConfig, build_pairs, pairs_from_poses, parse_pair_mode
 from skd_ros.tools.replay import main as replay_main
 from skd_ros.tools.simulate import main as simulate_main
 

@@ -19,7 +19,7 @@ from typing import Any
 from .bag_writer import BagWriter
 from .base import DamagedDataWarning, Dataset, DatasetError, Scan
 from .kitti import KittiDataset
-from .pairs import Pair, read_pairs, write_pairs
+from .pair_files import Pair, read_pairs, write_pairs
 from .point_files import PointFileDataset
 from .rosbag import RosbagDataset
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from skd_ros.detectors.attention import FeatNetDetector
 from skd_ros.detectors.base import Detector, Selection
 from skd_ros.detectors.elf import ElfDetector
-from skd_ros.detectors.featnet import FeatNetDetector
 from skd_ros.detectors.iss import IssDetector
 from skd_ros.detectors.random import RandomDetector
 from skd_ros.detectors.skd import (

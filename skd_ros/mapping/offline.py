@@ -23,7 +23,7 @@ from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.registration import pose_errors
-from skd_ros.replay import machine
+from skd_ros.replay_run import machine
 
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402 (after the backend)

@@ -24,7 +24,7 @@ from skd_ros.detectors import UnknownDetectorError
 from skd_ros.evaluation import add_pipeline_arguments, pipeline_from
 from skd_ros.kiss import KissError, KissIcpConfig
 from skd_ros.nodes.odometry import OdometryConfig
-from skd_ros.odometry_eval import OdometryEvalConfig, run
+from skd_ros.odometry_evaluation import OdometryEvalConfig, run
 from skd_ros.pipeline import ConfigError, PipelineConfig
 from skd_ros.registration import RansacConfig
 

@@ -39,7 +39,7 @@ from skd_ros.evaluation import (
 from skd_ros.kiss import KISS_MATCHER, evaluate_kiss_matcher
 from skd_ros.pipeline import ConfigError, PipelineConfig
 from skd_ros.registration import RansacConfig
-from skd_ros.replay import (
+from skd_ros.replay_run import (
     FIELD_REFERENCES,
     Loaded,
     ReplayConfig,

@@ -46,7 +46,7 @@ from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet, file_sha256
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
 from skd_ros.pipeline import PipelineConfig
 from skd_ros.registration import RansacConfig
-from skd_ros.replay import plain
+from skd_ros.replay_run import plain
 from skd_ros.train.adapt_data import (
     KISS_ICP,
     AdaptError,

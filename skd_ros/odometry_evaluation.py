@@ -5,7 +5,7 @@
 descriptors, once per scan) feeding one :class:`~skd_ros.nodes.odometry.OdometryChain` per
 solver (the node's logic, without ROS). It writes ``out/<timestamp>/`` (``results.json``,
 ``summary.md``, ``trajectory.png``, ``config.yaml``; ``out/latest`` links to it) and returns
-the results dict. Errors: ``skd_ros.trajectory`` (ATE, RPE, KITTI drift).
+the results dict. Errors: ``skd_ros.trajectory_errors`` (ATE, RPE, KITTI drift).
 
 Ground truth, one of: the dataset's own poses (a KITTI ``poses.txt``, a bag's pose topic), a
 KITTI-format poses file, or a pairs file whose rows ``0 j`` give scan j in scan 0's frame (as
@@ -33,9 +33,9 @@ from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import ConfigError, Pipeline, PipelineConfig
 from skd_ros.registration import SOLVERS
-from skd_ros.replay import machine, new_run_dir
+from skd_ros.replay_run import machine, new_run_dir
 from skd_ros.report import odometry_markdown, plot_trajectories
-from skd_ros.trajectory import trajectory_errors
+from skd_ros.trajectory_errors import trajectory_errors
 
 KISS_ICP = 'kiss-icp'
 
