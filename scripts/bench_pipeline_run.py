@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 import skd_ros
+from skd_ros.nn.featnet_infer import infer
 from skd_ros.nn.ops import grid_nms
 from skd_ros.nn.skd_fast import shape_features
 from skd_ros.pipeline import Pipeline, PipelineConfig
@@ -120,7 +121,7 @@ def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, fl
             'student MLP': lambda: detector.net(features),
             'grid NMS': lambda: grid_nms(cloud, prob, pipeline.config.nms_cell),
             'ball query': lambda: model._ball(cloud[None], centers[None]),
-            '3DFeat-Net': lambda: model.infer(cloud, centers, dtype=detector.dtype),
+            '3DFeat-Net': lambda: infer(model, cloud, centers, dtype=detector.dtype),
         }
         out = {}
         for name, step in steps.items():

@@ -22,6 +22,7 @@ import torch
 from skd_ros.detectors import available_detectors, make_detector
 from skd_ros.memory import keep_freed_memory
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, PRECISIONS, FeatNet
+from skd_ros.nn.featnet_infer import infer
 from skd_ros.nn.ops import crop, voxel_downsample
 
 WEIGHTS_FIELDS = ('featnet_weights', 'skd_weights', 'skd_fast_weights')  # None: shipped
@@ -223,8 +224,8 @@ class Pipeline:
         if centers.shape[0] == 0 or cloud.shape[0] == 0:
             return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
         with torch.inference_mode():
-            out = self.model.infer(
-                cloud, centers, dtype=self.detector.dtype, orientation=orientation
+            out = infer(
+                self.model, cloud, centers, dtype=self.detector.dtype, orientation=orientation
             )
         return out['descriptor'].float().cpu().numpy()
 

@@ -7,7 +7,6 @@ import pytest
 import torch
 from conftest import shared_data
 
-from skd_ros.nn import featnet
 from skd_ros.nn.featnet import (
     DEFAULT_WEIGHTS,
     FeatNet,
@@ -186,61 +185,6 @@ def test_forward_shares_one_ball_query_with_the_same_result():
         desc = model.describe(pts, centers, det['orientation'])['descriptor']
     assert torch.equal(out['attention'], det['attention'])
     assert torch.equal(out['descriptor'], desc)
-
-
-def test_infer_matches_forward_in_fp32():
-    model = _trained_like(FeatNet())
-    pts = _cloud(700, seed=7)
-    centers = pts[:, :150]  # more than one block of 64 centres
-    with torch.no_grad():
-        ref = model(pts, centers)
-    out = model.infer(pts[0], centers[0])
-    for key in ('attention', 'orientation', 'descriptor'):
-        torch.testing.assert_close(out[key], ref[key][0], rtol=1e-5, atol=1e-6)
-    detect_only = model.infer(pts[0], centers[0], describe=False)
-    assert set(detect_only) == {'attention', 'orientation'}
-    torch.testing.assert_close(detect_only['orientation'], ref['orientation'][0])
-
-
-def test_infer_in_bf16_stays_close_to_fp32():
-    model = FeatNet.load(DEFAULT_WEIGHTS)
-    pts = _cloud(3000, seed=8, scale=15.0)
-    centers = pts[0, :256]
-    fp32 = model.infer(pts[0], centers)
-    bf16 = model.infer(pts[0], centers, dtype=torch.bfloat16)
-    for key in ('attention', 'orientation', 'descriptor'):
-        assert bf16[key].dtype == torch.float32
-    cosine = (fp32['descriptor'] * bf16['descriptor']).sum(-1)
-    assert float(cosine.min()) > 0.98
-    angle = torch.acos((fp32['orientation'] * bf16['orientation']).sum(-1).clamp(-1, 1))
-    assert float(angle.median()) < math.radians(1.0)
-
-
-@pytest.mark.skipif(
-    featnet._ONEDNN_LINEAR is None,
-    reason='no oneDNN bf16 kernel: torch without oneDNN or a CPU without bf16',
-)
-def test_fused_bf16_linear_gives_the_values_of_linear_then_relu():
-    """The oneDNN kernel of ``FeatNet.infer``'s bf16 layers is a speed-up only."""
-    gen = torch.Generator().manual_seed(3)
-    x = torch.randn(8, 64, 128, generator=gen).bfloat16()
-    wb = (
-        torch.randn(256, 128, generator=gen).bfloat16(),
-        torch.randn(256, generator=gen).bfloat16(),
-    )
-    plain = torch.nn.functional.linear(x, *wb)
-    assert torch.equal(featnet._linear(x, wb), plain)
-    assert torch.equal(featnet._linear(x, wb, relu=True), plain.relu())
-    assert torch.equal(featnet._linear(x, (wb[0], None)), torch.nn.functional.linear(x, wb[0]))
-
-
-def test_infer_refuses_training_mode_and_saliency_without_description():
-    model = FeatNet()
-    pts = _cloud(100)[0]
-    with pytest.raises(RuntimeError, match='eval-mode'):
-        model.infer(pts, pts[:10])
-    with pytest.raises(ValueError, match='description'):
-        model.eval().infer(pts, pts[:10], saliency_layers=(3,), describe=False)
 
 
 def test_inference_dtype_names_and_validation():

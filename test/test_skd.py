@@ -85,11 +85,11 @@ def test_saliency_center_gradient_matches_finite_difference(model):
 
 
 def test_analytic_center_saliency_equals_autograd_on_every_layer():
-    # the pipeline's analytic backward pass (FeatNet.infer) against generic autograd, with the
+    # the pipeline's analytic backward pass (featnet_infer) against generic autograd, with the
     # shipped weights on a real-looking cloud: same gradients, descriptors and orientations
     model = FeatNet.load(DEFAULT_WEIGHTS)
     cloud = _cloud(2000, seed=3) * torch.tensor([2.0, 2.0, 1.0])
-    candidates = torch.arange(0, len(cloud), 7)  # several blocks of 64 centres
+    candidates = torch.arange(0, len(cloud), 7)  # 286: two blocks of EVAL_BLOCK_CENTERS
     fast = compute_saliency(model, cloud, candidates, LAYERS, 'center')
     reference = autograd_saliency(model, cloud, candidates, LAYERS, 'center', chunk=100)
     torch.testing.assert_close(fast.descriptor, reference.descriptor, rtol=1e-5, atol=1e-6)

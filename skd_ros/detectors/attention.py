@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from skd_ros.detectors.base import Detector, Selection, empty_selection, random_subset
+from skd_ros.nn.featnet_infer import infer
 from skd_ros.nn.ops import radius_nms
 
 if TYPE_CHECKING:
@@ -34,7 +35,7 @@ class FeatNetDetector(Detector):
             return empty_selection(cloud.device)
         # Stage 1: attention at every candidate.
         candidates = random_subset(n, self.config.num_candidates, self.config.seed, cloud.device)
-        detection = model.infer(cloud, cloud[candidates], (), self.dtype, describe=False)
+        detection = infer(model, cloud, cloud[candidates], (), self.dtype, describe=False)
         attention, orientation = detection['attention'], detection['orientation']
         # Stage 2: NMS over the 50 nearest neighbours within the radius (sorted by score).
         if self.config.nms_radius > 0:

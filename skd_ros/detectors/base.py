@@ -40,7 +40,7 @@ class Detector(ABC):
 
     def __init__(self, config: PipelineConfig) -> None:
         self.config = config
-        self.dtype = inference_dtype(config.precision, config.device)  # FeatNet.infer's
+        self.dtype = inference_dtype(config.precision, config.device)  # featnet_infer.infer's
 
     @abstractmethod
     def select(self, cloud: torch.Tensor, model: FeatNet, k: int) -> Selection:

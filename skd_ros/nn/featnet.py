@@ -5,7 +5,8 @@ in eval mode each Linear+BatchNorm pair runs as one folded Linear. Orientation c
 regressed unit vector (cos t, sin t) is a direction in the input frame, and the description
 branch rotates each neighbourhood by -t about z, so that rotating the cloud by a yaw and the
 orientation with it leaves the descriptor unchanged (the reference writes the rotation by +t;
-the sign only flips what the detector learns).
+the sign only flips what the detector learns). The inference-only fused path (folded layers in
+cache-sized blocks, bf16, the analytic saliency) is ``skd_ros.nn.featnet_infer``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ _CPU_BF16_FLAGS = ('amx_bf16', 'avx512_bf16')  # bf16 matrix products in hardwar
 
 
 def inference_dtype(precision: str, device: str | torch.device) -> torch.dtype:
-    """Return the dtype of ``FeatNet.infer``'s wide layers for a ``precision`` on ``device``.
+    """Return the dtype of ``featnet_infer.infer``'s wide layers for ``precision`` on ``device``.
 
     'auto' is bf16 where the hardware multiplies bf16 matrices natively (CUDA with bf16
     support, x86 CPUs with AMX or AVX-512 BF16) and fp32 elsewhere, where bf16 would be slower.
@@ -39,11 +40,12 @@ def inference_dtype(precision: str, device: str | torch.device) -> torch.dtype:
         return torch.bfloat16 if precision == 'bf16' else torch.float32
     if torch.device(device).type == 'cuda':
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
-    return torch.bfloat16 if _cpu_has_bf16() else torch.float32
+    return torch.bfloat16 if cpu_has_bf16() else torch.float32
 
 
 @functools.cache  # a fact of the machine: read /proc/cpuinfo once
-def _cpu_has_bf16() -> bool:
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bf16 matrices in hardware (AMX or AVX-512 BF16)."""
     try:
         flags = Path('/proc/cpuinfo').read_text().split()
     except OSError:  # not Linux: stay with fp32
@@ -55,7 +57,7 @@ def to_orientation_frame(offsets: torch.Tensor, orientation: torch.Tensor) -> to
     """Rotate neighbourhood offsets (..., 3) by -t about z: into the orientation's frame.
 
     ``orientation``: unit (cos t, sin t) (..., 2), broadcastable against ``offsets``' leading
-    dimensions (the training and the fused inference paths both rotate with this).
+    dimensions (the training path and the fused inference, ``featnet_infer``, both use this).
     """
     cos, sin = orientation[..., :1], orientation[..., 1:]
     ox, oy = offsets[..., :1], offsets[..., 1:2]
@@ -94,7 +96,7 @@ def config_from_dict(cls: type, values: dict, **extra):
 
 @dataclass(frozen=True)
 class FeatNetConfig:
-    """Architecture of 3DFeat-Net (METHOD.md); defaults are the paper's."""
+    """Architecture of 3DFeat-Net; defaults are the paper's (Yew & Lee, ECCV 2018)."""
 
     radius: float = 2.0
     num_samples: int = 64
@@ -135,7 +137,7 @@ class LinearBN(nn.Module):
         """Linear + BatchNorm without the ReLU (callers that max-pool apply it after the max)."""
         if self.training:
             return self._batch_norm(self.linear(x))
-        weight, bias = self._folded()
+        weight, bias = self.folded()
         return F.linear(x, weight, bias)
 
     def affine_concat(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
@@ -148,14 +150,14 @@ class LinearBN(nn.Module):
         if self.training:
             weight = self.linear.weight
             return self._batch_norm(F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:]))
-        weight, bias = self._folded()
+        weight, bias = self.folded()
         return F.linear(x, weight[:, :c]) + F.linear(pooled, weight[:, c:], bias)
 
     def _batch_norm(self, y: torch.Tensor) -> torch.Tensor:
         """Training-mode BatchNorm1d over every leading position of ``y`` (..., c_out)."""
         return self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)
 
-    def _folded(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def folded(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Linear weight and bias with the batch norm's running statistics folded in."""
         scale = self.bn.weight * torch.rsqrt(self.bn.running_var + self.bn.eps)
         bias = self.bn.bias - self.bn.running_mean * scale
@@ -276,58 +278,6 @@ class FeatNet(nn.Module):
         desc = self._describe(points, centers, idx, det['orientation'], False)
         return {**det, 'descriptor': desc['descriptor']}
 
-    # -- fused inference ---------------------------------------------------------------------
-    @torch.no_grad()
-    def infer(
-        self,
-        points: torch.Tensor,
-        centers: torch.Tensor,
-        saliency_layers: tuple[int, ...] = (),
-        dtype: torch.dtype | None = None,
-        describe: bool = True,
-        orientation: torch.Tensor | None = None,
-    ) -> dict:
-        """Eval-mode ``forward`` plus the centre saliency, in one pass of cache-sized blocks.
-
-        ``points`` (N,3), ``centers`` (M,3), one cloud. Returns ``attention`` (M,),
-        ``orientation`` (M,2), and with ``describe`` ``descriptor`` (M,D) and ``center_grad``
-        {layer: (M,3)}: the gradient of ``0.5 ||F_l||^2`` w.r.t. each centre with its
-        neighbours and orientation fixed (``skd_ros.nn.saliency``, mode 'center'), by an
-        analytic backward pass through the folded layers instead of autograd (same values to
-        float rounding in the points' dtype, the default). ``dtype`` bfloat16 runs the hidden
-        layers' matrix products in bf16 (4x fp32 on a CPU with AMX); each branch's first
-        layer, the heads, the descriptor output and the gradient sums stay in the points'
-        dtype. A known ``orientation`` (M,2) skips the detection branch (``attention`` NaN).
-        """
-        if self.training:
-            raise RuntimeError('FeatNet.infer is eval-mode only; use detect/describe to train')
-        if saliency_layers and not describe:
-            raise ValueError('FeatNet.infer: saliency needs the description branch')
-        m = centers.shape[0]
-        out = {'attention': points.new_empty(m), 'orientation': points.new_empty(m, 2)}
-        if describe:
-            out['descriptor'] = points.new_empty(m, self.config.descriptor_dim)
-            out['center_grad'] = {layer: points.new_empty(m, 3) for layer in saliency_layers}
-        if m == 0:
-            return out
-        idx = self._ball(points[None], centers[None])[0]
-        weights = _EvalWeights(self, dtype or points.dtype)
-        for s in range(0, m, EVAL_BLOCK_CENTERS):
-            part = slice(s, s + EVAL_BLOCK_CENTERS)
-            near = points.index_select(0, idx[part].reshape(-1)).reshape(*idx[part].shape, 3)
-            offsets = (near - centers[part].unsqueeze(1)) / self.config.radius
-            if orientation is None:
-                attention, frame = _detect_block(weights, offsets)
-            else:
-                attention, frame = torch.full_like(offsets[:, 0, 0], torch.nan), orientation[part]
-            out['attention'][part], out['orientation'][part] = attention, frame
-            if describe:
-                descriptor, grads = _describe_block(weights, offsets, frame, saliency_layers)
-                out['descriptor'][part] = descriptor
-                for layer, grad in grads.items():
-                    out['center_grad'][layer][part] = grad / self.config.radius
-        return out
-
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, **metadata) -> None:
         """Write config, fp32 state dict and ``metadata`` (steps, seed, ...) to ``path``."""
@@ -356,163 +306,3 @@ class FeatNet(nn.Module):
             raise WeightsError(f'{path}: not a valid FeatNet weights file ({exc})') from exc
         model.metadata = blob.get('metadata', {})
         return model.to(device).eval()
-
-
-class _EvalWeights:
-    """The folded (weight, bias) of every layer, once per ``FeatNet.infer`` call.
-
-    The hidden layers (all but each branch's first layer, the heads and the output) are cast
-    to ``dtype``.
-    """
-
-    def __init__(self, net: FeatNet, dtype: torch.dtype) -> None:
-        def folded(layer: LinearBN, dtype: torch.dtype | None = None):
-            w, b = layer._folded()
-            return (w, b) if dtype is None else (w.to(dtype), b.to(dtype))
-
-        self.dtype = dtype
-        self.det_first = folded(net.det_mlp1[0])
-        self.det_hidden = [folded(layer, dtype) for layer in net.det_mlp1[1:]]
-        self.det_mlp2 = [folded(layer, dtype) for layer in net.det_mlp2]
-        self.attention = (net.attention_head.weight, net.attention_head.bias)
-        self.orientation = (net.orientation_head.weight, net.orientation_head.bias)
-        self.desc_first = folded(net.desc_mlp1[0])
-        self.desc_hidden = [folded(layer, dtype) for layer in net.desc_mlp1[1:]]
-        w, b = folded(net.desc_mlp2[0], dtype)
-        c = w.shape[1] // 2  # the concat layer: [sample feature, max-pooled feature]
-        self.concat = (w[:, :c].contiguous(), w[:, c:].contiguous(), b)
-        self.desc_rest = [folded(layer, dtype) for layer in net.desc_mlp2[1:]]
-        self.desc_out = folded(net.desc_out)
-        self.radius = net.config.radius
-        if len(self.det_hidden) < 1:
-            raise ValueError('FeatNet.infer needs at least two detect_mlp1 layers')
-
-
-def _onednn_linear():
-    """Return oneDNN's fused linear (+ pointwise) op, or None where torch lacks it.
-
-    None too on a CPU without bf16 matrix instructions (e.g. AVX2 only): oneDNN has no bf16
-    kernel there and the op raises.
-    """
-    if not _cpu_has_bf16():
-        return None
-    try:
-        return torch.ops.mkldnn._linear_pointwise.default
-    except (AttributeError, RuntimeError):
-        return None
-
-
-_ONEDNN_LINEAR = _onednn_linear()
-
-
-def _linear(
-    x: torch.Tensor, wb: tuple[torch.Tensor, torch.Tensor], relu: bool = False
-) -> torch.Tensor:
-    """``F.linear`` (then ReLU); bf16 on a CPU runs oneDNN's fused kernel (same values, ~1.8x).
-
-    MKL's bf16 ``addmm`` first copies the bias into the output and the ReLU is another pass;
-    oneDNN adds both inside the matrix product. fp32, CUDA, and CPUs without the op
-    (``_onednn_linear``) keep ``F.linear``.
-    """
-    if _ONEDNN_LINEAR is not None and x.dtype == torch.bfloat16 and x.device.type == 'cpu':
-        return _ONEDNN_LINEAR(x, wb[0], wb[1], 'relu' if relu else 'none', [], '')
-    y = F.linear(x, *wb)
-    return F.relu(y, inplace=True) if relu else y
-
-
-def _relu_linear(x: torch.Tensor, wb: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    return _linear(x, wb, relu=True)
-
-
-def _relu_backward(grad: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
-    """``grad`` where the ReLU ``output`` > 0, else 0 (aten's kernel: 7x faster than a mask)."""
-    return torch.ops.aten.threshold_backward(grad, output, 0)
-
-
-def _detect_block(w: _EvalWeights, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Attention (m,) and orientation (m,2) of one block of neighbourhoods (m,S,3)."""
-    x = _relu_linear(offsets, w.det_first).to(w.dtype)
-    for i, wb in enumerate(w.det_hidden):
-        y = _linear(x, wb)
-        # max(relu(y)) == relu(max(y)): the last layer's ReLU on the pooled feature only
-        x = F.relu(y.amax(dim=1) if i == len(w.det_hidden) - 1 else y, inplace=True)
-    for wb in w.det_mlp2:
-        x = _relu_linear(x, wb)
-    x = x.to(offsets.dtype)
-    attention = F.softplus(F.linear(x, *w.attention).squeeze(-1))
-    orientation = F.normalize(F.linear(x, *w.orientation), dim=-1, eps=1e-8)
-    return attention, orientation
-
-
-def _describe_block(
-    w: _EvalWeights,
-    offsets: torch.Tensor,
-    orientation: torch.Tensor,
-    saliency_layers: tuple[int, ...],
-) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
-    """Descriptors (m,D) and centre gradients {layer: (m,3)} (times the radius) of one block."""
-    local = to_orientation_frame(offsets, orientation[:, None])
-    acts = [_relu_linear(local, w.desc_first).to(w.dtype)]
-    for wb in w.desc_hidden:
-        acts.append(_relu_linear(acts[-1], wb))
-    concat_layer = len(acts) + 1  # the [x, max x] layer's number
-    # the argmax only serves a gradient through the concat layer (layers >= 3): skip it else
-    if any(layer >= concat_layer for layer in saliency_layers):
-        pooled, pooled_arg = acts[-1].max(dim=1)
-    else:
-        pooled, pooled_arg = acts[-1].amax(dim=1), None
-    sample_w, pooled_w, bias = w.concat
-    pooled_term = F.linear(pooled, pooled_w, bias).unsqueeze(1)
-    acts.append(_linear(acts[-1], (sample_w, None)).add_(pooled_term).relu_())
-    for wb in w.desc_rest:
-        acts.append(_relu_linear(acts[-1], wb))
-    last = len(acts) + 1  # the layer number of the pre-normalisation descriptor
-    top, top_arg = acts[-1].max(dim=1) if last in saliency_layers else (acts[-1].amax(1), None)
-    raw = F.linear(top.to(offsets.dtype), *w.desc_out)
-    grads = {
-        layer: _center_grad(w, acts, raw, pooled_arg, top_arg, layer, orientation)
-        for layer in saliency_layers
-    }
-    return F.normalize(raw, dim=-1, eps=1e-8), grads
-
-
-def _center_grad(
-    w: _EvalWeights,
-    acts: list[torch.Tensor],
-    raw: torch.Tensor,
-    pooled_arg: torch.Tensor | None,
-    top_arg: torch.Tensor | None,
-    layer: int,
-    orientation: torch.Tensor,
-) -> torch.Tensor:
-    """``-R(t)^T d(0.5 ||F_layer||^2)/d(local offsets)``, summed over each centre's samples.
-
-    Backpropagates by hand through the description layers: ReLU masks, the matrix products
-    transposed, and each max-pool's gradient to its argmax sample (autograd splits it among
-    tied samples, which are identical padded copies here, so the sums agree).
-    """
-    concat_at = 1 + len(w.desc_hidden)  # index in ``acts`` of the [x, max x] layer
-    if layer == len(acts) + 1:  # the pre-normalisation descriptor, after the last max-pool
-        g_top = (raw @ w.desc_out[0]).to(w.dtype)
-        grad = torch.zeros_like(acts[-1]).scatter_(1, top_arg.unsqueeze(1), g_top.unsqueeze(1))
-        j = len(acts) - 1
-        grad = _relu_backward(grad, acts[j])
-    else:
-        j = layer - 1
-        grad = acts[j]  # d(0.5 ||F||^2)/dF = F, already zero where the ReLU is off
-    while j > 0:
-        if j == concat_at:
-            sample_w, pooled_w, _ = w.concat
-            below = grad @ sample_w
-            pooled = grad.sum(dim=1) @ pooled_w
-            below.scatter_add_(1, pooled_arg.unsqueeze(1), pooled.unsqueeze(1))
-        elif j > concat_at:
-            below = grad @ w.desc_rest[j - concat_at - 1][0]
-        else:
-            below = grad @ w.desc_hidden[j - 1][0]
-        j -= 1
-        grad = _relu_backward(below, acts[j])
-    local = grad.to(raw.dtype).sum(dim=1) @ w.desc_first[0]  # (m,3), in the rotated frame
-    cos, sin = orientation[:, :1], orientation[:, 1:]
-    gx, gy = local[:, :1], local[:, 1:2]
-    return -torch.cat([cos * gx - sin * gy, sin * gx + cos * gy, local[:, 2:]], dim=1)

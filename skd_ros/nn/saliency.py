@@ -10,7 +10,7 @@ once from ``E = sum_i 0.5 ||F_l(c_i)||^2``:
 - ``mode='center'`` (default): the gradient w.r.t. each candidate's own position as the centre of
   its neighbourhood (the offsets ``(p_k - c_i) / r``), neighbours held fixed. Because each centre
   enters only its own term of ``E``, one backward pass gives every ``S_i``. In eval mode that
-  pass is written out by hand (``FeatNet.infer``: ReLU masks, transposed matrix products, each
+  pass is written out by hand (``featnet_infer``: ReLU masks, transposed matrix products, each
   max-pool's gradient to its argmax) and fused with the forward pass in cache-sized blocks;
   ``autograd_saliency`` is the generic reference it is tested against.
 - ``mode='points'``: the gradient w.r.t. the input points, each point collecting the terms of all
@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import torch
 
 from skd_ros.nn.featnet import FeatNet
+from skd_ros.nn.featnet_infer import infer
 
 LAYERS = (1, 2, 3, 4)
 MODES = ('center', 'points')
@@ -87,7 +88,7 @@ def compute_saliency(
 ) -> SaliencyResult:
     """Saliency of ``cloud`` (N,3) at the points ``candidates`` (M,) int64.
 
-    Mode 'center' with a model in eval mode runs ``FeatNet.infer`` (one ball query, the
+    Mode 'center' with a model in eval mode runs ``featnet_infer.infer`` (one ball query, the
     analytic backward pass, its wide layers in ``dtype``); anything else runs
     ``autograd_saliency``, the reference, to which the analytic pass is equal in fp32.
     """
@@ -95,7 +96,7 @@ def compute_saliency(
     if mode != 'center' or model.training:
         return autograd_saliency(model, cloud, candidates, layers, mode)
     points = cloud.detach()
-    out = model.infer(points, points[candidates], layers, dtype)
+    out = infer(model, points, points[candidates], layers, dtype)
     xyz = points[candidates]
     initial = out['center_grad']
     return SaliencyResult(

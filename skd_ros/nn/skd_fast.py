@@ -25,12 +25,8 @@ import torch
 from torch import nn
 
 from skd_ros.nn import kernels
-from skd_ros.nn.featnet import (
-    _ONEDNN_LINEAR,
-    WeightsError,
-    check_weights_file,
-    config_from_dict,
-)
+from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
+from skd_ros.nn.featnet_infer import ONEDNN_LINEAR
 from skd_ros.nn.ops import use_kernel
 from skd_ros.nn.skd import file_sha256
 
@@ -232,15 +228,15 @@ class SkdFastNet(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """Logits (M,) of feature rows (M, F).
 
-        Inference on a CPU with oneDNN's fused linear (``featnet._ONEDNN_LINEAR``) adds each
+        Inference on a CPU with oneDNN's fused linear (``featnet_infer.ONEDNN_LINEAR``) adds each
         bias and ReLU inside the matrix product: the same values, ~1.3-2x faster.
         """
         x = (features - self.feature_mean) / self.feature_std
-        if torch.is_grad_enabled() or _ONEDNN_LINEAR is None or x.device.type != 'cpu':
+        if torch.is_grad_enabled() or ONEDNN_LINEAR is None or x.device.type != 'cpu':
             return self.mlp(x).squeeze(-1)
         hidden, last = self.mlp[:-1:2], self.mlp[-1]  # the Linear + ReLU pairs, the head
         for layer in hidden:
-            x = _ONEDNN_LINEAR(x, layer.weight, layer.bias, 'relu', [], '')
+            x = ONEDNN_LINEAR(x, layer.weight, layer.bias, 'relu', [], '')
         return last(x).squeeze(-1)
 
     def score(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:

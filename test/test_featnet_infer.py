@@ -1,0 +1,84 @@
+"""Fused 3DFeat-Net inference: equal to the training model's forward in fp32, close in bf16."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from skd_ros.nn import featnet_infer
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS, EVAL_BLOCK_CENTERS, FeatNet
+from skd_ros.nn.featnet_infer import infer
+
+
+def _cloud(n: int, seed: int = 0, scale: float = 10.0) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    return torch.from_numpy(rng.uniform(-scale, scale, (1, n, 3))).float()
+
+
+def _trained_like(model: FeatNet) -> FeatNet:
+    """Run a few training-mode batches so batch-norm statistics are not the identity."""
+    model.train()
+    with torch.no_grad():
+        for seed in range(3):
+            pts = _cloud(400, seed)
+            model(pts, pts[:, :64])
+    return model.eval()
+
+
+def test_infer_matches_forward_in_fp32():
+    model = _trained_like(FeatNet())
+    pts = _cloud(700, seed=7)
+    centers = pts[:, :600]  # three blocks of EVAL_BLOCK_CENTERS
+    with torch.no_grad():
+        ref = model(pts, centers)
+    assert centers.shape[1] > 2 * EVAL_BLOCK_CENTERS
+    out = infer(model, pts[0], centers[0])
+    for key in ('attention', 'orientation', 'descriptor'):
+        torch.testing.assert_close(out[key], ref[key][0], rtol=1e-5, atol=1e-6)
+    detect_only = infer(model, pts[0], centers[0], describe=False)
+    assert set(detect_only) == {'attention', 'orientation'}
+    torch.testing.assert_close(detect_only['orientation'], ref['orientation'][0])
+
+
+def test_infer_in_bf16_stays_close_to_fp32():
+    model = FeatNet.load(DEFAULT_WEIGHTS)
+    pts = _cloud(3000, seed=8, scale=15.0)
+    centers = pts[0, :256]
+    fp32 = infer(model, pts[0], centers)
+    bf16 = infer(model, pts[0], centers, dtype=torch.bfloat16)
+    for key in ('attention', 'orientation', 'descriptor'):
+        assert bf16[key].dtype == torch.float32
+    cosine = (fp32['descriptor'] * bf16['descriptor']).sum(-1)
+    assert float(cosine.min()) > 0.98
+    angle = torch.acos((fp32['orientation'] * bf16['orientation']).sum(-1).clamp(-1, 1))
+    assert float(angle.median()) < math.radians(1.0)
+
+
+@pytest.mark.skipif(
+    featnet_infer.ONEDNN_LINEAR is None,
+    reason='no oneDNN bf16 kernel: torch without oneDNN or a CPU without bf16',
+)
+def test_fused_bf16_linear_gives_the_values_of_linear_then_relu():
+    """The oneDNN kernel of ``infer``'s bf16 layers is a speed-up only."""
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(8, 64, 128, generator=gen).bfloat16()
+    wb = (
+        torch.randn(256, 128, generator=gen).bfloat16(),
+        torch.randn(256, generator=gen).bfloat16(),
+    )
+    plain = torch.nn.functional.linear(x, *wb)
+    assert torch.equal(featnet_infer._linear(x, wb), plain)
+    assert torch.equal(featnet_infer._linear(x, wb, relu=True), plain.relu())
+    assert torch.equal(
+        featnet_infer._linear(x, (wb[0], None)), torch.nn.functional.linear(x, wb[0])
+    )
+
+
+def test_infer_refuses_training_mode_and_saliency_without_description():
+    model = FeatNet()
+    pts = _cloud(100)[0]
+    with pytest.raises(RuntimeError, match='eval-mode'):
+        infer(model, pts, pts[:10])
+    with pytest.raises(ValueError, match='description'):
+        infer(model.eval(), pts, pts[:10], saliency_layers=(3,), describe=False)
