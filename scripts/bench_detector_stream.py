@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/bench_detector_stream.py [--seconds 300] [--rate 10]
         [--data ../shared/data/kitti00] [--startup] [--registration] [--json OUT.json]
-        [-p name:=value ...]
+        [--fastdds-profile config/fastdds_large_clouds.xml | none] [-p name:=value ...]
 
 A bench, not a test. The detector runs as its console script at the shipped defaults in its own
 process (input QoS reliable, as the README advises for multi-MB clouds; ``-p`` adds parameters);
@@ -13,7 +13,9 @@ load. ``--registration`` also runs ``skd_registration`` (shipped defaults) on th
 ``skd/descriptors`` and reports its rate and latency (publish to ``skd/odometry`` received) and CPU
 use the same way. ``--startup`` first measures the time from starting the executable to the
 first keypoints, cold (after ``drop_caches`` where allowed) and then warm, while scans stream
-at the same rate.
+at the same rate. ``--fastdds-profile`` (default: the shipped ``config/fastdds_large_clouds.xml``)
+is exported as ``FASTRTPS_DEFAULT_PROFILES_FILE`` to this process (the publisher) and the nodes;
+``none`` keeps Fast DDS's defaults (a 512 KB shared-memory segment, which loses clouds).
 """
 
 from __future__ import annotations
@@ -57,6 +59,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--startup', action='store_true', help='also time cold and warm starts')
     p.add_argument('--registration', action='store_true', help='also run skd_registration')
     p.add_argument('--json', type=Path, default=None, help='also write the results here')
+    p.add_argument(
+        '--fastdds-profile',
+        default=str(ROOT / 'config' / 'fastdds_large_clouds.xml'),
+        help="Fast DDS XML profile for every participant, or 'none' for Fast DDS's defaults",
+    )
     p.add_argument('-p', dest='params', action='append', default=[], help='extra name:=value')
     return p
 
@@ -217,11 +224,18 @@ def _rate(latency: np.ndarray, elapsed: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark(s) and print the results as JSON."""
     args = parser().parse_args(argv)
+    if args.fastdds_profile != 'none':  # before the first participant: Fast DDS reads it then
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = args.fastdds_profile
     clouds = load_clouds(args.data)
     extra = ['-p', 'qos_reliability:=reliable']
     for value in args.params:
         extra += ['-p', value]
-    results: dict = {'host': os.uname().nodename, 'cpus': os.cpu_count(), 'extra': extra}
+    results: dict = {
+        'host': os.uname().nodename,
+        'cpus': os.cpu_count(),
+        'extra': extra,
+        'fastdds_profile': args.fastdds_profile,
+    }
     if args.startup:
         cold = drop_page_cache()
         results['startup_s'] = {
