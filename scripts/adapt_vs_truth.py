@@ -6,8 +6,8 @@ RECORDING: the KITTI-style folder the runs adapted on; TRUE_POSES: its KITTI pos
 simulator's ``poses.txt``); RUN_DIR: ``skd_train adapt`` outputs. For each run's held-out pairs
 (the same pairs and seed-0 yaws as its report) prints the shipped rows (the default
 ``skd_fast`` and SKD) and every run's adapted rows, scored against TRUE_POSES instead of the
-transforms the run trained with. A bench script, for docs/RESULTS.md (issue 12: what the
-odometry costs).
+transforms the run trained with: what training on the odometry's transforms instead of true
+poses costs. A bench script, for docs/RESULTS.md.
 """
 
 from __future__ import annotations

@@ -64,7 +64,7 @@ ICP_COLUMNS = ('icp_rte_m', 'icp_rre_deg', 'icp_rre_euler_deg')
 
 @dataclass(frozen=True)
 class EvaluationConfig:
-    """What to evaluate and how; defaults follow the protocol (METHOD.md)."""
+    """What to evaluate and how; defaults follow the paper's protocol (Tinchev et al., Sec. IV)."""
 
     data: str = ''  # kitti00-layout folder, for evaluate(); evaluate_pairs() ignores it
     methods: tuple[str, ...] = ('featnet', 'random')

@@ -2,8 +2,9 @@
 
 The registration table has the paper's columns (Table "Geometric registration", RTE, RRE,
 success rate, average iterations, inlier ratio); the paper's own rows are quoted beside ours,
-labelled as the paper's, on the paper's datasets (METHOD.md, "Paper Table", and
-``../shared/paper/skd_paper.tex``). They are quoted numbers, never measured here.
+labelled as the paper's, on the paper's datasets (Tinchev et al., RA-L 2021, Table
+``tab:geom_errors`` of ``../shared/paper/skd_paper.tex``). They are quoted numbers, never
+measured here.
 
 Field-tool references that are not a detector + descriptor of ours (``results['references']``,
 KISS-Matcher) get registration and time rows only: matching score and repeatability are not

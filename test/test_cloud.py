@@ -173,8 +173,8 @@ def test_organized_cloud_with_row_padding(flavour):
     )
 
 
-def test_must_show_rclpy_big_endian_padded_cloud():
-    """The issue's must-show: big-endian, padded point_step, int16 ring, float64 time, count 3."""
+def test_rclpy_big_endian_padded_cloud():
+    """Big-endian, padded point_step, int16 ring, float64 time and a count-3 field all decode."""
     # x y z f32 @0..11, 4 junk, time f64 @16, ring i16 @24, 2 junk, normal 3 x f32 @28, 4 junk.
     point_step = 44
     rows = [

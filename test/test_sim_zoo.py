@@ -1,4 +1,4 @@
-"""Tests of the simulator's sensor zoo, rigs and scenes beyond streets (issue #11, part 1)."""
+"""Tests of the simulator's sensor zoo, rigs and scenes beyond streets."""
 
 import numpy as np
 import open3d as o3d

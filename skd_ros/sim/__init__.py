@@ -1,4 +1,4 @@
-"""Synthetic LiDAR worlds and scans with exact poses (issues #3, #11).
+"""Synthetic LiDAR worlds and scans with exact poses.
 
 Procedural worlds (`make_world`: streets 'urban', 'suburban', 'sparse' and scenes 'indoor',
 'construction', 'forest'), LiDAR models (`sensor_model`: spinning 'hdl64', 'os1-128', 'hdl32',

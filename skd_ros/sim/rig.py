@@ -114,7 +114,7 @@ class RigMotion:
 
 
 # A car: the sensor on the roof, following the road (no motion of its own, so its gait is
-# never used, and no body: the simulator as it was before rigs existed).
+# never used, and no body).
 _CAR = RigModel(
     name='car', height_m=None, speed_ms=None, gait_hz=(1.0, 1.0), bias_deg=(0.0, 0.0), waves=(),
     body=(),

@@ -13,13 +13,14 @@ the scene too, so their warped positions have a neighbourhood in the positive.
 
 Every cloud is returned as ``support`` (``support_points`` points of the 0.2 m voxel crop, the
 neighbourhoods are drawn from it, as dense as the test data) and ``centers`` (``num_clusters``
-points by farthest-point sampling of a ``sample_points`` subset, METHOD.md's 4096 / 512).
+points by farthest-point sampling of a ``sample_points`` subset: 4096 / 512, as in 3DFeat-Net's
+training, Yew & Lee, ECCV 2018).
 """
 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -116,13 +117,13 @@ class DataError(ValueError):
 
 @dataclass(frozen=True)
 class PairConfig:
-    """How training clouds are cut, moved and noised (METHOD.md's protocol by default)."""
+    """How training clouds are cut, moved and noised (by default as 3DFeat-Net's training)."""
 
     crop_radius_m: float = 20.0
     voxel_m: float = 0.2
-    support_points: int = 16384
-    sample_points: int = 4096
-    num_clusters: int = 512
+    support_points: int = field(default=16384, metadata={'help': 'points of each cloud'})
+    sample_points: int = field(default=4096, metadata={'help': 'points the net samples'})
+    num_clusters: int = field(default=512, metadata={'help': 'keypoint clusters per cloud'})
     max_shift_m: float = 3.0
     keep_fraction: float = 0.8
     jitter_sigma: float = 0.01
@@ -131,7 +132,13 @@ class PairConfig:
     rot_sigma: float = 0.06
     rot_clip: float = 0.18
     random_yaw: bool = False
-    sim_fraction: float = 0.0
+    sim_fraction: float = field(
+        default=0.0,
+        metadata={
+            'help': 'share of triplets from simulated pairs (skd_ros.sim), '
+            'the rest from real scans'
+        },
+    )
     overlap_cell_m: float = 0.5
 
     def __post_init__(self) -> None:

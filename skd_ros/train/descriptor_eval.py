@@ -1,8 +1,8 @@
 """Descriptor validation on held-out simulated clusters: false-positive rate at 95 % recall.
 
-The 3DFeat-Net / 3DMatch-style descriptor metric (issue #4), here on simulated pairs with exact
-poses, for the shipped 3DFeat-Net weights, an untrained FeatNet (random init, torch seed 0, the
-floor) and Open3D FPFH (the classical reference), all on the same clusters.
+The 3DFeat-Net / 3DMatch-style descriptor metric, here on simulated pairs with exact poses, for
+the shipped 3DFeat-Net weights, an untrained FeatNet (random init, torch seed 0, the floor) and
+Open3D FPFH (the classical reference), all on the same clusters.
 
     python -m skd_ros.train.descriptor_eval --pairs 12 --clusters 128 --seed 1000 \
         --output build/descriptor_eval.json
