@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from skd_ros.tools.bench import STAGES, format_report
+from skd_ros.tools.bench import STAGES, format_report, measure
 from skd_ros.tools.bench import main as bench_main
 
 
@@ -62,6 +62,21 @@ def test_sweeps_and_report(bench_results):
     for name in ('random', 'iss+fpfh', 'kiss-matcher'):
         assert bench_results['methods'][name]['wide_stages']['total']['wall_ms'] > 0
     assert report.count('| kiss-matcher |') == 2 and 'Wide baseline (' in report
+
+
+def test_measure_takes_each_stage_median_and_totals_them():
+    # three runs of a pipeline with a preprocess and a RANSAC stage only: (wall ms, CPU ms)
+    runs = iter([
+        {'ransac': (10.0, 1.0), 'preprocess': (1.0, 4.0)},  # the warm-up run, not counted
+        {'ransac': (30.0, 2.0), 'preprocess': (9.0, 6.0)},
+        {'ransac': (40.0, 5.0), 'preprocess': (2.0, 9.0)},
+        {'ransac': (35.0, 8.0), 'preprocess': (3.0, 7.0)},
+    ])  # fmt: skip
+    out = measure(lambda target, source: next(runs), None, None, repeats=3)
+    assert list(out) == ['preprocess', 'ransac', 'total', 'load_average']  # STAGES order
+    assert out['preprocess'] == {'wall_ms': 3.0, 'cpu_ms': 7.0}  # medians, not means
+    assert out['ransac'] == {'wall_ms': 35.0, 'cpu_ms': 5.0}
+    assert out['total'] == {'wall_ms': 38.0, 'cpu_ms': 12.0}
 
 
 def test_missing_scan_is_exit_code_2(capsys):

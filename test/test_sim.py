@@ -214,15 +214,39 @@ def test_bag_payloads_are_deterministic(tmp_path, storage):
 
 
 def test_motion_distortion_moves_late_columns_only():
+    """Each column is cast from the pose at its own firing time, as the config says.
+
+    The first column is the undistorted scan's; the last quarter lies on the world's surfaces
+    from its firing poses, and off them by about the sensor's motion from the stamp pose.
+    """
     config = SequenceConfig(seed=2, n_scans=1, azimuth_steps=720, noise=False)
     still = Sequence(config).frame(0).scan.points
-    moving = Sequence(replace(config, motion_distortion=True)).frame(0).scan.points
-    first = (still['time'] == 0) & (still['ring'] < 40)
-    first_m = (moving['time'] == 0) & (moving['ring'] < 40)
-    np.testing.assert_allclose(
-        np.sort(still['x'][first]), np.sort(moving['x'][first_m]), atol=1e-4
+    sequence = Sequence(replace(config, motion_distortion=True))
+    moving = sequence.frame(0).scan.points
+    first = moving[moving['time'] == 0]
+    assert len(first) > 0 and np.array_equal(first, still[still['time'] == 0])
+
+    period = 1.0 / sequence.sensor.rate_hz
+    late = moving[moving['time'] > 0.75 * period]
+    fired = sequence.trajectory.pose_at(late['time'].astype(np.float64))  # scan 0 is at t=0
+    stamp = np.broadcast_to(sequence.trajectory.pose_at(0.0), fired.shape)
+    origin = sequence.trajectory.pose_at(np.array([0.0, 0.75 * period, period]))[:, :3, 3]
+    motion_late, motion_end = np.linalg.norm(origin[1:] - origin[0], axis=1)
+    assert motion_late > 0.5  # the drive moves the sensor enough to see
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(sequence.world.mesh.vertices.astype(np.float32)),
+        o3d.core.Tensor(sequence.world.mesh.triangles.astype(np.uint32)),
     )
-    assert len(still) != len(moving) or not np.array_equal(still['x'], moving['x'])
+
+    def off_mesh(poses: np.ndarray) -> np.ndarray:
+        xyz = np.stack([late['x'], late['y'], late['z']], axis=1).astype(np.float64)
+        world = np.einsum('nij,nj->ni', poses[:, :3, :3], xyz) + poses[:, :3, 3]
+        return scene.compute_distance(o3d.core.Tensor(world.astype(np.float32))).numpy()
+
+    assert off_mesh(fired).max() < 1e-2
+    moved = np.percentile(off_mesh(stamp), 99)
+    assert 0.5 * motion_late < moved < 1.5 * motion_end
 
 
 def test_pair_sampler_distances_transforms_and_determinism():
