@@ -407,6 +407,36 @@ def crop(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
 
 
 @_compiled()
+def split_rows_at_x_cell(
+    points: np.ndarray, rows: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Split ``rows`` (ascending) at a plane of ``voxel`` cells near the median x.
+
+    Returns (rows whose cell lies below the plane, the others), both ascending: no cell has
+    rows on both sides, and every cell of the first comes before every cell of the second in
+    ``voxel_grid``'s lexicographic order, so the two halves' grids concatenated are the whole's.
+    The cells are computed as ``voxel_grid`` computes them (float64 x / voxel, floored).
+    """
+    k = rows.shape[0]
+    step = max(1, k // 1024)
+    sample = np.empty((k + step - 1) // step)
+    for j in range(sample.shape[0]):
+        sample[j] = np.float64(points[rows[j * step], 0]) / voxel
+    plane = math.floor(np.median(sample))
+    low = np.empty(k, np.int64)
+    high = np.empty(k, np.int64)
+    n_low, n_high = 0, 0
+    for j in range(k):
+        if math.floor(np.float64(points[rows[j], 0]) / voxel) < plane:
+            low[n_low] = rows[j]
+            n_low += 1
+        else:
+            high[n_high] = rows[j]
+            n_high += 1
+    return low[:n_low], high[:n_high]
+
+
+@_compiled()
 def voxel_grid(
     points: np.ndarray, rows: np.ndarray, voxel: float
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -16,13 +16,16 @@ fewer than ``num_samples`` found -> repeat the first found; none found -> the ne
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import open3d as o3d
 import torch
 
-from skd_ros.nn import kernels
+from skd_ros.nn import kernels, threads
 
 _CDIST_CHUNK_ELEMENTS = 1 << 24  # distance-matrix entries per chunk on the dense path
+_PARALLEL_VOXEL_ROWS = 20_000  # smaller clouds: one thread is quicker than two
 NMS_MAX_NEIGHBORS = 50  # 3DFeat-Net's NMS: neighbours compared within the radius
 
 
@@ -120,8 +123,7 @@ def knn(
 def _ball_single(points, centers, radius: float, s: int, backend: str) -> torch.Tensor:
     """First ``s`` in-ball points per centre in rank order, padded; returns idx (M,s)."""
     if use_kernel(backend, points, centers):
-        idx = kernels.ball_query(_float32_array(points), _float32_array(centers), radius, s)
-        return torch.from_numpy(idx)
+        return torch.from_numpy(_ball_query_kernel(points, centers, radius, s))
     n, m = points.shape[0], centers.shape[0]
     rank = _order_rank(points)
     chunk = max(1, _CDIST_CHUNK_ELEMENTS // max(1, n))
@@ -138,6 +140,14 @@ def _ball_single(points, centers, radius: float, s: int, backend: str) -> torch.
     if empty.any():
         idx[empty, 0] = _knn_single(points, centers[empty], 1, 'torch')[:, 0]
     return torch.where(idx >= 0, idx, idx[:, :1])
+
+
+def _ball_query_kernel(points, centers, radius: float, s: int) -> np.ndarray:
+    """``kernels.ball_query``, the centres split over the worker threads (the same result)."""
+    cloud, centres = _float32_array(points), _float32_array(centers)
+    parts = np.array_split(centres, min(threads.workers(), max(1, len(centres) // 64)))
+    calls = [functools.partial(kernels.ball_query, cloud, part, radius, s) for part in parts]
+    return np.concatenate(threads.run_parallel(calls))
 
 
 def ball_query(
@@ -256,9 +266,21 @@ def voxel_downsample(
     points = np.asarray(points, dtype=np.float32)
     rows = np.arange(len(points)) if rows is None else np.asarray(rows, dtype=np.int64)
     if kernels.AVAILABLE:
-        return kernels.voxel_grid(points, rows, voxel)
+        return _voxel_grid_kernel(points, rows, voxel)
     mean, nearest = _voxel_downsample_torch(torch.from_numpy(points[rows, :3]), voxel)
     return mean.numpy(), rows[nearest.numpy()]
+
+
+def _voxel_grid_kernel(
+    points: np.ndarray, rows: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``kernels.voxel_grid``, split at a plane of cells over two threads (the same result)."""
+    if threads.workers() < 2 or len(rows) < _PARALLEL_VOXEL_ROWS:
+        return kernels.voxel_grid(points, rows, voxel)
+    halves = [h for h in kernels.split_rows_at_x_cell(points, rows, voxel) if len(h)]
+    calls = [functools.partial(kernels.voxel_grid, points, half, voxel) for half in halves]
+    grids = threads.run_parallel(calls)
+    return np.concatenate([g[0] for g in grids]), np.concatenate([g[1] for g in grids])
 
 
 def _voxel_downsample_torch(

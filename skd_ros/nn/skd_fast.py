@@ -14,9 +14,9 @@ weights file names the SKD and 3DFeat-Net files it was distilled for (SHA-256).
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from skd_ros.nn import kernels
+from skd_ros.nn import kernels, threads
 from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
 from skd_ros.nn.featnet_infer import ONEDNN_LINEAR
 from skd_ros.nn.ops import use_kernel
@@ -77,21 +77,16 @@ def shape_features(
 def _local_shapes_cpu(
     cloud: torch.Tensor, rows: torch.Tensor | None, scales: tuple[float, ...]
 ) -> list[torch.Tensor]:
-    """``kernels.local_shape`` at every scale, the scales on up to torch's thread count.
-
-    The kernel releases the GIL, so the scales run side by side in threads.
-    """
+    """``kernels.local_shape`` at every scale, the scales side by side (``nn.threads``)."""
     points = cloud.detach().contiguous().numpy()
     index = np.arange(len(points)) if rows is None else rows.cpu().numpy().astype(np.int64)
     outs = [np.empty((len(index), SCALE_FEATURES), np.float32) for _ in scales]
-    workers = min(len(scales), torch.get_num_threads())
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        jobs = [
-            pool.submit(kernels.local_shape, points, index, h, out)
+    threads.run_parallel(
+        [
+            functools.partial(kernels.local_shape, points, index, h, out)
             for h, out in zip(scales, outs, strict=True)
         ]
-        for job in jobs:
-            job.result()
+    )
     return [torch.from_numpy(out) for out in outs]
 
 
