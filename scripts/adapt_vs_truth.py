@@ -7,7 +7,7 @@ simulator's ``poses.txt``); RUN_DIR: ``skd_train adapt`` outputs. For each run's
 (the same pairs and seed-0 yaws as its report) prints the shipped rows (the default
 ``skd_fast`` and SKD) and every run's adapted rows, scored against TRUE_POSES instead of the
 transforms the run trained with: what training on the odometry's transforms instead of true
-poses costs. A bench script, for docs/RESULTS.md.
+poses costs. A bench script (numbers for docs/benchmarks.md, "Adaptation").
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@
 # once and reused; replay/SET/ gets one skd_replay run per set, including the real handheld
 # sequences balm_os0_handheld (validation only) and hilti_xt32_handheld at 1.5-30 m. The table of
 # every set is printed at the end (scripts/heldout_table.py). Extra options go to skd_replay
-# (default: the detectors and references of docs/RESULTS.md, "Wide baselines").
+# (default: the detectors and references of docs/benchmarks.md, "Wide baselines").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/wide}

@@ -170,7 +170,7 @@ def fpfh_features(
 
     Normals point towards the sensor (the origin of the scan frame). Open3D leaves their sign to
     its eigen solver, which does not turn with the cloud: on a KITTI scan and its yawed copy 38 %
-    of the FPFH descriptors differed by more than 0.1, none once oriented (docs/RESULTS.md).
+    of the FPFH descriptors differed by more than 0.1, none once oriented.
     """
     points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.astype(np.float64)))
     points.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(normal_radius, 30))

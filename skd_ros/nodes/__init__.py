@@ -8,7 +8,7 @@
 A node shares the cores with DDS, the publishers and the other nodes, so torch's OpenMP threads
 sleep between parallel regions instead of spinning (``OMP_WAIT_POLICY=PASSIVE``, set here, before
 any node module loads torch; an environment that sets it wins). On 2 cores at 10 Hz that halved
-the detector's CPU use and its stage times (docs/RESULTS.md, "Every scan of a 10 Hz LiDAR").
+the detector's CPU use and its stage times.
 """
 
 import os

@@ -19,7 +19,7 @@ The same estimators run on both, so the comparison is fair:
 - motion (where the real data has poses): per scan-to-scan step, the translation and rotation,
   and the spread (std) of roll and pitch of every pose relative to the first.
 
-From the project root (the HDL-64 vs KITTI table of docs/RESULTS.md):
+From the project root (the simulator table of docs/benchmarks.md):
   python -m skd_ros.sim.stats --real ../shared/data/kitti00 --figure docs/images/sim_vs_kitti.png
 and, e.g., a simulated handheld XT-32 indoors against the real handheld sequence:
   python -m skd_ros.sim.stats --real ../shared/data/real_sequences/hilti_xt32_handheld \
