@@ -41,7 +41,7 @@ close() {
   "$BIN/skd_replay" "$K" --pairs "$K/pairs_refined.txt" --random-yaw --detectors skd,featnet \
     --reference iss+fpfh,kiss-matcher --num-keypoints 512 --no-progress --out "$o/iss_fpfh"
   # [close-4]
-  "$BIN/skd_replay" "$K" --pairs "$K/pairs_refined.txt" --detectors skd_fast --reference none \
+  "$BIN/skd_replay" "$K" --pairs "$K/pairs_refined.txt" --detectors skd_fast --reference skd_fast+fpfh \
     --num-keypoints 512 --no-progress --out "$o/no_yaw"
   # [close-5]
   "$BIN/skd_replay" "$K" --pairs "$K/pairs_refined.txt" --random-yaw --detectors featnet \
