@@ -30,17 +30,19 @@ from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache
 class ContextTrainConfig:
     """Context pretraining run."""
 
-    out: str = 'runs/context'
+    out: str = field(
+        default='runs/context', metadata={'help': 'run folder (context.pt is written there)'}
+    )
     data: SkdDataConfig = field(default_factory=SkdDataConfig)
     context: ContextConfig = field(default_factory=ContextConfig)
-    variance: float = 0.9
-    lr: float = 1e-3
-    max_steps: int = 3000
-    max_minutes: float = 10.0
+    variance: float = field(default=0.9, metadata={'help': 'PCA variance kept'})
+    lr: float = field(default=1e-3, metadata={'help': "Adam's learning rate"})
+    max_steps: int = field(default=3000, metadata={'help': 'step cap'})
+    max_minutes: float = field(default=10.0, metadata={'help': 'wall-time cap, minutes'})
     checkpoint_every: int = 100
     val_every: int = 100
-    seed: int = 0
-    threads: int = 2
+    seed: int = field(default=0, metadata={'help': 'seed of the weights and the pairs'})
+    threads: int = field(default=2, metadata={'help': 'torch CPU threads'})
 
 
 def random_yaw(xyz: torch.Tensor, generator: torch.Generator) -> torch.Tensor:

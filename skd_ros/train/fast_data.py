@@ -28,11 +28,13 @@ from skd_ros.train.skd_data import PairSource, SkdDataConfig
 class FastDataConfig:
     """Teacher and pairs of the cache."""
 
-    skd_weights: str = 'skd_ros/weights/skd.pt'
+    skd_weights: str = field(
+        default='skd_ros/weights/skd.pt', metadata={'help': 'the teacher SKD weights'}
+    )
     pairs: SkdDataConfig = field(
         default_factory=lambda: SkdDataConfig(sim_sources='zoo', num_pairs=200)
     )
-    cache: str = 'build/fast_cache'
+    cache: str = field(default='build/fast_cache', metadata={'help': 'cached pairs root'})
 
 
 def fast_cache_dir(config: FastDataConfig) -> Path:

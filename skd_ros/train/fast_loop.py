@@ -42,21 +42,23 @@ from skd_ros.train.skd_loop import (
 class FastTrainConfig:
     """One distillation run."""
 
-    out: str = 'runs/skd_fast'
+    out: str = field(
+        default='runs/skd_fast', metadata={'help': 'run folder (skd_fast.pt is written there)'}
+    )
     data: FastDataConfig = field(default_factory=FastDataConfig)
     student: FastConfig = field(default_factory=FastConfig)  # ignored with init_weights
     init_weights: str | None = None
-    lr: float = 1e-3
-    batch: int = 8192  # candidates per step
-    label_weight: float = 0.0
-    max_steps: int = 3000
-    max_minutes: float = 15.0
-    val_every: int = 100
+    lr: float = field(default=1e-3, metadata={'help': "Adam's learning rate"})
+    batch: int = field(default=8192, metadata={'help': 'candidates per step'})
+    label_weight: float = field(default=0.0, metadata={'help': "weight of SKD's own labels"})
+    max_steps: int = field(default=3000, metadata={'help': 'step cap'})
+    max_minutes: float = field(default=15.0, metadata={'help': 'wall-time cap, minutes'})
+    val_every: int = field(default=100, metadata={'help': 'validation interval, steps'})
     val_k: int = 256
     guard: str | None = None  # folder of SKD-cached pairs (with clouds) not to forget
     guard_floor: float = 0.0  # the least matching score on them a kept checkpoint may have
-    seed: int = 0
-    threads: int = 2
+    seed: int = field(default=0, metadata={'help': 'seed of the weights and the batches'})
+    threads: int = field(default=2, metadata={'help': 'torch CPU threads'})
 
     def __post_init__(self) -> None:
         if self.label_weight < 0:

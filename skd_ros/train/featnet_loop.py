@@ -59,28 +59,59 @@ class TrainError(ValueError):
 class FeatNetTrainConfig:
     """Everything one ``skd_train featnet`` run depends on."""
 
-    data_root: str = '../shared/data/real_scans'
+    data_root: str = field(
+        default='../shared/data/real_scans', metadata={'help': 'folder with manifest.tsv'}
+    )
     holdout: tuple[str, ...] = HOLDOUT_SCANS
-    out: str = ''  # '' -> runs/featnet/<timestamp>
-    seed: int = 0
-    device: str = 'cpu'
-    threads: int = 2
-    batch_size: int = 2
-    lr: float = 1e-3
-    stage1_steps: int = 150
-    max_steps: int = 100000
-    max_minutes: float = 35.0
-    checkpoint_minutes: float = 3.0
-    val_every: int = 50
-    val_triplets: int = 8
-    margin: float = 0.2
-    corr_weight: float = 0.0
-    orient_weight: float = 0.0
+    out: str = field(default='', metadata={'help': 'run folder (default runs/featnet/<time>)'})
+    seed: int = field(default=0, metadata={'help': 'seed of the weights and the triplets'})
+    device: str = field(
+        default='cpu', metadata={'help': 'where to train', 'choices': ('cpu', 'cuda')}
+    )
+    threads: int = field(default=2, metadata={'help': 'torch CPU threads'})
+    batch_size: int = field(default=2, metadata={'help': 'triplets per step'})
+    lr: float = field(default=1e-3, metadata={'help': "Adam's learning rate"})
+    stage1_steps: int = field(default=150, metadata={'help': 'steps of stage 1 (no yaw)'})
+    max_steps: int = field(default=100000, metadata={'help': 'step cap'})
+    max_minutes: float = field(default=35.0, metadata={'help': 'wall-time cap, minutes'})
+    checkpoint_minutes: float = field(
+        default=3.0, metadata={'help': 'minutes between checkpoints'}
+    )
+    val_every: int = field(default=50, metadata={'help': 'validation interval, steps'})
+    val_triplets: int = field(default=8, metadata={'help': 'triplets of each validation'})
+    margin: float = field(default=0.2, metadata={'help': 'margin of the triplet loss'})
+    corr_weight: float = field(
+        default=0.0,
+        metadata={'help': 'weight of the InfoNCE term on known correspondences (0: paper loss)'},
+    )
+    orient_weight: float = field(
+        default=0.0,
+        metadata={'help': 'weight of the orientation-equivariance term (stage 2; 0: paper loss)'},
+    )
     temperature: float = 0.1
-    init_weights: str = ''  # '' -> random init; else a FeatNet.save file to fine-tune from
-    sim_sources: str = 'streets'  # key of skd_ros.train.data.SIM_SOURCES
-    pair_cache: str = ''  # '' -> simulate pairs live; else a `skd_train pairs` folder
-    precision: str = 'auto'  # autocast dtype of forward/backward (nn.featnet.inference_dtype)
+    init_weights: str = field(
+        default='',
+        metadata={'help': 'featnet.pt to fine-tune from (new run; default: random init)'},
+    )
+    sim_sources: str = field(
+        default='streets',
+        metadata={
+            'help': 'simulated sensors/rigs/worlds to train on (skd_ros.train.data.SIM_SOURCES)',
+            'choices': sorted(SIM_SOURCES),
+        },
+    )
+    pair_cache: str = field(
+        default='',
+        metadata={'help': 'simulated pairs from `skd_train pairs` DIR (default: simulated live)'},
+    )
+    precision: str = field(
+        default='auto',
+        metadata={
+            'help': 'autocast of forward/backward '
+            '(auto: bf16 where the CPU multiplies it natively)',
+            'choices': PRECISIONS,
+        },
+    )
     pair: PairConfig = field(default_factory=PairConfig)
     model: FeatNetConfig = field(default_factory=FeatNetConfig)
 

@@ -13,7 +13,7 @@ written are kept) and a larger ``pairs_per_source`` extends a cache.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,11 +30,19 @@ CACHE_VERSION = 1
 class PairCacheConfig:
     """What ``build_pair_cache`` renders."""
 
-    sources: str = 'zoo'
-    pairs_per_source: int = 64
-    positive_max_m: float = 30.0
-    crop_radius_m: float = 25.0
-    voxel_m: float = 0.1
+    sources: str = field(
+        default='zoo',
+        metadata={
+            'help': 'simulated streams (skd_ros.train.data.SIM_SOURCES)',
+            'choices': sorted(SIM_SOURCES),
+        },
+    )
+    pairs_per_source: int = field(default=64, metadata={'help': 'pairs of each stream'})
+    positive_max_m: float = field(
+        default=30.0, metadata={'help': 'farthest the two scans of a pair are apart, m'}
+    )
+    crop_radius_m: float = field(default=25.0, metadata={'help': 'radius kept of a scan, m'})
+    voxel_m: float = field(default=0.1, metadata={'help': 'voxel grid of the kept clouds, m'})
 
     def __post_init__(self) -> None:
         if self.sources not in SIM_SOURCES:

@@ -16,7 +16,7 @@ kitti00 is never read here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,17 +39,31 @@ REHEARSAL_ORIGIN = 'rehearsal:'  # origin prefix of a rehearsal pair (skd_train 
 class SkdDataConfig:
     """Where the cached pairs come from and how many."""
 
-    featnet_weights: str = 'skd_ros/weights/featnet.pt'
-    real_root: str = '../shared/data/real_scans'
-    cache: str = 'build/skd_cache'
-    num_pairs: int = 48
-    num_candidates: int = 4096  # what the skd detector scores per scan (PipelineConfig)
+    featnet_weights: str = field(
+        default='skd_ros/weights/featnet.pt',
+        metadata={'help': '3DFeat-Net weights to use', 'flag': '--featnet'},
+    )
+    real_root: str = field(
+        default='../shared/data/real_scans', metadata={'help': 'folder with manifest.tsv'}
+    )
+    cache: str = field(default='build/skd_cache', metadata={'help': 'cached pairs root'})
+    num_pairs: int = field(default=48, metadata={'help': 'pairs to cache'})
+    num_candidates: int = field(
+        default=4096,
+        metadata={'help': 'candidates per scan (what the skd detector scores, PipelineConfig)'},
+    )
     mode: str = 'center'
     max_shift_m: float = 3.0
     keep_fraction: float = 0.8
     jitter_sigma: float = 0.01
     tilt_sigma_rad: float = 0.02
-    sim_sources: str = 'streets'  # key of skd_ros.train.data.SIM_SOURCES
+    sim_sources: str = field(
+        default='streets',
+        metadata={
+            'help': 'simulated streams of the odd pairs (skd_ros.train.data.SIM_SOURCES)',
+            'choices': sorted(SIM_SOURCES),
+        },
+    )
     seed: int = 0
     threads: int = 2
 

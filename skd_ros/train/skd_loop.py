@@ -56,29 +56,36 @@ EPS = 1e-6  # the least class count balanced_bce divides by
 class SkdTrainConfig:
     """SKD training run."""
 
-    context: str = 'runs/context/context.pt'  # not read with init_weights
+    context: str = field(
+        default='runs/context/context.pt',
+        metadata={'help': 'context.pt of skd_train context (not read with init_weights)'},
+    )
     init_weights: str | None = None  # a trained skd.pt to fine-tune (layer, hidden, inputs too)
-    out: str = 'runs/skd'
+    out: str = field(default='runs/skd', metadata={'help': 'run folder (skd.pt is written there)'})
     data: SkdDataConfig = field(default_factory=SkdDataConfig)
-    layer: int = 0  # 0: choose on the validation pairs
+    layer: int = field(default=0, metadata={'help': 'saliency layer, 0: auto (validation)'})
     hidden: int = 64
     use_saliency: bool = True
     use_descriptor: bool = True
     use_context: bool = True
     radius_m: float = 1.0
-    mutual: bool = True
+    mutual: bool = field(
+        default=True, metadata={'help': 'labels with the mutual check (--no-mutual: without)'}
+    )
     angular_deg: float = 0.0  # > 0: labels also within range x tan(angular_deg) (adapt's 3)
-    lr: float = 1e-3
-    context_lr: float = 1e-4
-    max_steps: int = 4000
-    max_minutes: float = 25.0
-    val_every: int = 100
+    lr: float = field(default=1e-3, metadata={'help': "Phi's learning rate"})
+    context_lr: float = field(
+        default=1e-4, metadata={'help': "the context network's learning rate"}
+    )
+    max_steps: int = field(default=4000, metadata={'help': 'step cap'})
+    max_minutes: float = field(default=25.0, metadata={'help': 'wall-time cap, minutes'})
+    val_every: int = field(default=100, metadata={'help': 'validation interval, steps'})
     val_k: int = 256
     guard: str | None = None  # folder of cached pairs a kept checkpoint must not forget
     guard_floor: float = 0.0  # the least matching score on them a kept checkpoint may have
     rehearsal: float = 0.0  # share of steps drawing a rehearsal pair (REHEARSAL_ORIGIN), if any
-    seed: int = 0
-    threads: int = 2
+    seed: int = field(default=0, metadata={'help': 'seed of the weights and the pairs'})
+    threads: int = field(default=2, metadata={'help': 'torch CPU threads'})
 
     def __post_init__(self) -> None:
         if not 0 <= self.rehearsal < 1:
