@@ -111,9 +111,13 @@ def test_bad_weights_fail_configure_and_unconfigured_or_inactive_shutdowns_are_c
             assert lifecycle.state() == 'unconfigured', kind
             log = read_log(name)
             assert 'configure failed' in log and reason in log, (kind, log)
-            # The same bad file set at runtime is refused with the reason too.
+            # At runtime the executor reads only the zip's directory: a truncated file is refused
+            # with the reason; the others are found when the model loads (as just above).
             (result,) = tester.set_parameters(name, featnet_weights=str(bad_weights[kind]))
-            assert not result.successful and reason in result.reason, (kind, result.reason)
+            if kind == 'truncated':
+                assert not result.successful and reason in result.reason, result.reason
+            else:
+                assert result.successful, (kind, result.reason)
             if final == 'inactive':
                 (result,) = tester.set_parameters(name, featnet_weights=str(DEFAULT_WEIGHTS))
                 assert result.successful, result.reason
@@ -132,7 +136,7 @@ def active(tester):
         stop(process, signal.SIGTERM, name)
 
 
-def test_runtime_parameters_are_refused_with_the_reason(active, tester):
+def test_runtime_parameters_are_refused_with_the_reason(active, tester, bad_weights):
     _, _, name = active
     refused = {  # parameter -> (value, a word of the reason)
         'num_keypoints': ('many', 'type'),
@@ -144,7 +148,7 @@ def test_runtime_parameters_are_refused_with_the_reason(active, tester):
         'device': ('tpu', 'cpu'),
         'detector': ('SKD', 'must be one of'),
         'featnet_weights': ('/nonexistent/featnet.pt', 'existing weights file'),
-        'skd_weights': (str(DEFAULT_WEIGHTS), 'not a valid skd weights file'),  # a featnet file
+        'skd_weights': (str(bad_weights['truncated']), 'not a torch weights file'),
         'seed': (-1, '>= 0'),
         'max_input_points': (2.5, 'type'),
         'frame_id': (7, 'type'),
@@ -157,6 +161,32 @@ def test_runtime_parameters_are_refused_with_the_reason(active, tester):
     (result,) = tester.set_parameters(name, num_keypoints=32)
     assert result.successful, result.reason
     tester.set_parameters(name, num_keypoints=64)
+
+
+def test_a_bad_weights_file_at_runtime_is_counted_and_the_running_pipeline_kept(
+    active, tester, bad_weights
+):
+    """Files that pass the executor's check fail the rebuild: counted, logged, pipeline kept."""
+    probe, _, name = active
+    assert probe.request(good_cloud()), read_log(name)
+    failures = probe.wait_counter('rebuild_failures', 0)
+    try:
+        for kind, reason in (
+            ('corrupt', 'fails its CRC check'),
+            ('object', 'not a valid FeatNet weights file'),
+            ('model', 'not a valid FeatNet weights file'),
+        ):
+            (result,) = tester.set_parameters(name, featnet_weights=str(bad_weights[kind]))
+            assert result.successful, (kind, result.reason)
+            output = probe.request(good_cloud())  # the rebuild fails; the running pipeline answers
+            assert output, (kind, read_log(name))
+            assert output[0].width == 64, kind
+            failures += 1
+            assert probe.wait_counter('rebuild_failures', failures) == failures, kind
+            log = read_log(name)
+            assert 'new parameters not applied' in log and reason in log, (kind, log)
+    finally:
+        tester.set_parameters(name, featnet_weights='')
 
 
 def counters(probe: Probe) -> dict[str, int]:

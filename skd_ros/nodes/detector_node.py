@@ -13,41 +13,34 @@ What each state owns (as in ros2/demos lifecycle_py):
   and log timers.
 
 Parameters are validated by ``PipelineConfig.validate`` (in ``on_configure`` and for every runtime
-change); a runtime change is also refused when it is NaN or names a weights file that does not
-load. An accepted runtime change is applied by the worker thread before its next scan, so a model
-reload never blocks the executor.
+change); a runtime change is also refused when it is NaN or names a file that is no torch weights
+file (by its zip directory: the executor never loads weights). The model loads on the main
+thread, off the executor: at configuration (the node answers lifecycle and parameter requests
+meanwhile) and for an accepted runtime change, which the worker builds before its next scan; a
+change whose pipeline cannot be built keeps the running one (``rebuild_failures``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-import threading
+import os
+import zipfile
 from typing import Any
 
 import numpy as np
-import rclpy.parameter
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    SetParametersResult,
-)
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
 from skd_ros.cloud import CloudFormatError, xyz
 from skd_ros.detectors import available_detectors
-from skd_ros.nn.featnet import FeatNet, WeightsError
-from skd_ros.nn.skd import SkdNet
-from skd_ros.nn.skd_fast import SkdFastNet
+from skd_ros.nn.featnet import WeightsError
 from skd_ros.nodes.common import (
+    ParameterBinding,
+    ParameterSpec,
     ScanNode,
     ScanStats,
-    Worker,
-    check_reliability,
     diagnostic_array,
     input_qos,
     monotonic_ms,
@@ -55,7 +48,7 @@ from skd_ros.nodes.common import (
     spin,
 )
 from skd_ros.nodes.messages import descriptors_cloud, keypoints_cloud
-from skd_ros.pipeline import WEIGHTS_FIELDS, ConfigError, Pipeline, PipelineConfig
+from skd_ros.pipeline import WEIGHTS_FIELDS, Pipeline, PipelineConfig
 
 NODE_NAME = 'skd_detector'
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -75,57 +68,85 @@ COUNTERS = (
 )
 
 
-def _float_range(low: float, high: float) -> list[FloatingPointRange]:
-    return [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
+_DEFAULTS = PipelineConfig()
 
 
-def _int_range(low: int, high: int) -> list[IntegerRange]:
-    return [IntegerRange(from_value=low, to_value=high, step=1)]
+def _pipeline(
+    name: str, description: str, bounds: tuple[float, float] | None = None
+) -> ParameterSpec:
+    """Return a PipelineConfig field's parameter; its default ('' for the shipped weights)."""
+    value = getattr(_DEFAULTS, name)
+    return ParameterSpec('' if value is None else value, description, range=bounds)
 
 
-# ROS parameter -> (description, descriptor keywords). Every PipelineConfig field the node exposes
-# is here; the defaults come from PipelineConfig itself (config/detector.yaml mirrors them).
-PIPELINE_PARAMETERS: dict[str, tuple[str, dict[str, Any]]] = {
-    'detector': ('keypoint detector: one of ' + ', '.join(available_detectors()), {}),
-    'num_keypoints': ('keypoints per scan (at most)', {'integer_range': _int_range(1, 100_000)}),
-    'score_threshold': ('keep only keypoints whose score is at least this', {}),
-    'nms_radius': (
-        'non-maximum suppression radius in metres (0: off)',
-        {'floating_point_range': _float_range(0.0, 100.0)},
+# Every PipelineConfig field the node exposes; the defaults come from PipelineConfig itself
+# (config/detector.yaml mirrors them).
+PIPELINE_PARAMETERS = {
+    'detector': _pipeline(
+        'detector', 'keypoint detector: one of ' + ', '.join(available_detectors())
     ),
-    'nms_cell': (
+    'num_keypoints': _pipeline('num_keypoints', 'keypoints per scan (at most)', (1, 100_000)),
+    'score_threshold': _pipeline(
+        'score_threshold', 'keep only keypoints whose score is at least this'
+    ),
+    'nms_radius': _pipeline(
+        'nms_radius', 'non-maximum suppression radius in metres (0: off)', (0.0, 100.0)
+    ),
+    'nms_cell': _pipeline(
+        'nms_cell',
         'skd_fast: keep the best point per grid cell of this size in metres (0: off)',
-        {'floating_point_range': _float_range(0.0, 100.0)},
+        (0.0, 100.0),
     ),
-    'voxel_size': (
-        'voxel grid size in metres applied before detection (0: off)',
-        {'floating_point_range': _float_range(0.0, 100.0)},
+    'voxel_size': _pipeline(
+        'voxel_size', 'voxel grid size in metres applied before detection (0: off)', (0.0, 100.0)
     ),
-    'min_range': (
-        'drop points closer than this to the sensor, metres',
-        {'floating_point_range': _float_range(0.0, 10_000.0)},
+    'min_range': _pipeline(
+        'min_range', 'drop points closer than this to the sensor, metres', (0.0, 10_000.0)
     ),
-    'max_range': (
-        'drop points farther than this from the sensor, metres',
-        {'floating_point_range': _float_range(0.0, 10_000.0)},
+    'max_range': _pipeline(
+        'max_range', 'drop points farther than this from the sensor, metres', (0.0, 10_000.0)
     ),
-    'max_points': (
+    'max_points': _pipeline(
+        'max_points',
         'randomly subsample clouds larger than this after preprocessing',
-        {'integer_range': _int_range(1, 100_000_000)},
+        (1, 100_000_000),
     ),
-    'num_candidates': (
-        'candidate points scored per scan',
-        {'integer_range': _int_range(1, 10_000_000)},
+    'num_candidates': _pipeline(
+        'num_candidates', 'candidate points scored per scan', (1, 10_000_000)
     ),
-    'device': ("torch device: 'cpu' or 'cuda'", {}),
-    'precision': (
+    'device': _pipeline('device', "torch device: 'cpu' or 'cuda'"),
+    'precision': _pipeline(
+        'precision',
         "3DFeat-Net inference precision: 'auto' (bf16 where the hardware has it), 'fp32', 'bf16'",
-        {},
     ),
-    'featnet_weights': ('3DFeat-Net weights file; empty: the shipped weights', {}),
-    'skd_weights': ('SKD weights file (skd detectors); empty: the shipped weights', {}),
-    'skd_fast_weights': ('skd_fast student weights file; empty: the shipped weights', {}),
-    'seed': ('random seed (sampling, random detector)', {}),
+    'featnet_weights': _pipeline(
+        'featnet_weights', '3DFeat-Net weights file; empty: the shipped weights'
+    ),
+    'skd_weights': _pipeline(
+        'skd_weights', 'SKD weights file (skd detectors); empty: the shipped weights'
+    ),
+    'skd_fast_weights': _pipeline(
+        'skd_fast_weights', 'skd_fast student weights file; empty: the shipped weights'
+    ),
+    'seed': _pipeline('seed', 'random seed (sampling, random detector)'),
+}
+PARAMETERS = {
+    **PIPELINE_PARAMETERS,
+    'frame_id': ParameterSpec('', 'output frame; empty: the input frame'),
+    'max_input_points': ParameterSpec(
+        1_000_000,
+        'randomly subsample larger input clouds first (bounds memory/time)',
+        range=(1, 100_000_000),
+    ),
+    'autostart': ParameterSpec(True, 'configure and activate on start', read_only=True),
+    'qos_reliability': ParameterSpec(
+        'best_effort',
+        "input QoS reliability: 'best_effort' (sensor data) or 'reliable'",
+        read_only=True,
+    ),
+    'qos_depth': ParameterSpec(
+        5, 'input and output QoS history depth', read_only=True, range=(1, 1000)
+    ),
 }
 
 
@@ -134,119 +155,32 @@ class DetectorNode(ScanNode):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         self._pipeline: Pipeline | None = None
-        self._config: PipelineConfig | None = None
-        self._pending: PipelineConfig | None = None  # accepted change, built by the worker
-        self._pending_lock = threading.Lock()
         self._subscription = None
         self._report_timers: list[Any] = []
         self._stats = ScanStats(COUNTERS)
         self._last: dict[str, Any] = {}  # last scan's keypoints, latency, timings (diagnostics)
         self._reported: dict[str, int] = {}  # counters at the previous diagnostics message
         super().__init__(node_name, **kwargs)
-        self._declare_parameters()
-        self._frame_id = self.get_parameter('frame_id').value
-        self.add_on_set_parameters_callback(self._validate_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
-
-    # ----------------------------------------------------------------- parameters
-    def _declare_parameters(self) -> None:
-        defaults = PipelineConfig()
-        for name, (description, ranges) in PIPELINE_PARAMETERS.items():
-            value = getattr(defaults, name)
-            if name in WEIGHTS_FIELDS and value is None:
-                value = ''
-            self.declare_parameter(
-                name, value, ParameterDescriptor(description=description, **ranges)
-            )
-        self.declare_parameter(
-            'frame_id', '', ParameterDescriptor(description='output frame; empty: the input frame')
+        self._binding = ParameterBinding(
+            self, PARAMETERS, PIPELINE_PARAMETERS, PipelineConfig.from_dict, _check_weights
         )
-        self.declare_parameter(
-            'max_input_points',
-            1_000_000,
-            ParameterDescriptor(
-                description='randomly subsample larger input clouds first (bounds memory/time)',
-                integer_range=_int_range(1, 100_000_000),
-            ),
-        )
-        self.declare_parameter(
-            'autostart',
-            True,
-            ParameterDescriptor(description='configure and activate on start', read_only=True),
-        )
-        self.declare_parameter(
-            'qos_reliability',
-            'best_effort',
-            ParameterDescriptor(
-                description="input QoS reliability: 'best_effort' (sensor data) or 'reliable'",
-                read_only=True,
-            ),
-        )
-        self.declare_parameter(
-            'qos_depth',
-            5,
-            ParameterDescriptor(
-                description='input and output QoS history depth',
-                integer_range=_int_range(1, 1000),
-                read_only=True,
-            ),
-        )
-
-    def _config_from(self, changes: dict[str, Any]) -> PipelineConfig:
-        """Return the validated PipelineConfig of the parameters overlaid with ``changes``."""
-        values = {name: self.get_parameter(name).value for name in PIPELINE_PARAMETERS}
-        values.update(changes)
-        return PipelineConfig.from_dict(values)
-
-    def _validate_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> Any:
-        """Refuse, with the reason, a NaN, what PipelineConfig.validate refuses, bad weights."""
-        for p in parameters:
-            if isinstance(p.value, float) and math.isnan(p.value):
-                return SetParametersResult(successful=False, reason=f'{p.name}: NaN is no value')
-        changes = {p.name: p.value for p in parameters if p.name in PIPELINE_PARAMETERS}
-        if changes:
-            try:
-                self._config_from(changes)
-                _check_weights(changes)
-            except (ConfigError, WeightsError) as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
-        return SetParametersResult(successful=True)
-
-    def _apply_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> None:
-        """Hand an accepted pipeline change to the worker; frame_id applies at once."""
-        self._frame_id = self.get_parameter('frame_id').value
-        if self._config is not None and any(p.name in PIPELINE_PARAMETERS for p in parameters):
-            with self._pending_lock:
-                self._pending = self._config_from({})
-            self.get_logger().info(
-                'parameters changed: '
-                + ', '.join(f'{p.name}={p.value}' for p in parameters)
-                + ' (applied from the next scan)'
-            )
 
     # ----------------------------------------------------------------- lifecycle
-    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Validate the parameters, load the model and create the publishers."""
-        try:
-            check_reliability('qos_reliability', self.get_parameter('qos_reliability').value)
-            config = self._config_from({})
-            pipeline = Pipeline(config)
-        except Exception as exc:  # noqa: BLE001 - any load failure must be a FAILURE, logged
-            self.get_logger().error(f'configure failed: {type(exc).__name__}: {exc}')
-            return TransitionCallbackReturn.FAILURE
-        self._config, self._pipeline, self._pending = config, pipeline, None
+    def _build(self, config: PipelineConfig) -> None:
+        """Load the model (off the executor)."""
+        self._pipeline = Pipeline(config)
+
+    def _create_outputs(self) -> None:
         qos = output_qos(self.get_parameter('qos_depth').value)
         self._outputs = {
             'keypoints': self.create_lifecycle_publisher(PointCloud2, 'skd/keypoints', qos),
             'descriptors': self.create_lifecycle_publisher(PointCloud2, 'skd/descriptors', qos),
             'diagnostics': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', 10),
         }
-        self.get_logger().info(f'configured: {config}')
-        return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start the worker, subscribe to ``points`` and start the report timers."""
-        self._worker = Worker(f'{self.get_name()}_worker', self._process, self.loop_runner)
+        self._start_worker()
         qos = input_qos(
             self.get_parameter('qos_reliability').value, self.get_parameter('qos_depth').value
         )
@@ -281,14 +215,13 @@ class DetectorNode(ScanNode):
 
     def _release_configured(self) -> None:
         self._destroy_outputs()
-        self._pipeline = self._config = self._pending = None
+        self._pipeline = self._config = None
 
     # ----------------------------------------------------------------- scans
     def _process(self, item: tuple[PointCloud2, float]) -> None:
         """Worker thread: one scan in, keypoints and descriptors out (or a counted reason)."""
         msg, received_ms = item
         try:
-            self._rebuild_if_pending()
             points = self._read_points(msg)
             if points is None:
                 return
@@ -302,7 +235,8 @@ class DetectorNode(ScanNode):
                     'points (too few points, or the score threshold)',
                     throttle_duration_sec=WARN_THROTTLE_S,
                 )
-            header = Header(stamp=msg.header.stamp, frame_id=self._frame_id or msg.header.frame_id)
+            frame_id = self.get_parameter('frame_id').value or msg.header.frame_id
+            header = Header(stamp=msg.header.stamp, frame_id=frame_id)
             self._outputs['keypoints'].publish(
                 keypoints_cloud(header, keypoints.xyz, keypoints.score)
             )
@@ -353,30 +287,16 @@ class DetectorNode(ScanNode):
             points = points[np.sort(rng.choice(len(points), cap, replace=False))]
         return points
 
-    def _rebuild_if_pending(self) -> None:
-        """Apply an accepted parameter change (worker thread).
+    def _reconfigure(self, config: PipelineConfig) -> None:
+        """Worker thread: apply an accepted parameter change.
 
         ``num_keypoints`` is a per-call argument of ``Pipeline.run``; any other change builds a
-        new pipeline (and reloads the model).
+        new pipeline (and reloads the model); when that fails the running one is kept.
         """
-        with self._pending_lock:
-            config, self._pending = self._pending, None
-        if config is None or config == self._config:
-            return
-        if dataclasses.replace(config, num_keypoints=self._config.num_keypoints) == self._config:
-            self._config = config
-            return
-        try:
-            pipeline = Pipeline(config)
-        except Exception as exc:  # noqa: BLE001 - keep the running pipeline, say why
-            self._stats.count('rebuild_failures')
-            self.get_logger().error(
-                f'new parameters not applied, keeping the previous pipeline: '
-                f'{type(exc).__name__}: {exc}'
-            )
-            return
-        self._config, self._pipeline = config, pipeline
-        self.get_logger().info(f'pipeline rebuilt: {config}')
+        if dataclasses.replace(config, num_keypoints=self._config.num_keypoints) != self._config:
+            self._pipeline = Pipeline(config)
+            self.get_logger().info(f'pipeline rebuilt: {config}')
+        self._config = config
 
     # ----------------------------------------------------------------- reports
     def _publish_diagnostics(self) -> None:
@@ -388,7 +308,10 @@ class DetectorNode(ScanNode):
         message = 'ok' if not grew else 'new: ' + ', '.join(grew)
         values = {**counts, 'median_latency_ms': _fmt(median)}
         values.update({f'last_{key}': _fmt(value) for key, value in self._last.items()})
-        self._outputs['diagnostics'].publish(
+        publisher = self._outputs.get('diagnostics')  # None once cleaned up meanwhile
+        if publisher is None:
+            return
+        publisher.publish(
             diagnostic_array(
                 self.get_clock().now().to_msg(),
                 f'{self.get_name()}: keypoints',
@@ -408,16 +331,32 @@ class DetectorNode(ScanNode):
 
 
 def _check_weights(changes: dict[str, Any]) -> None:
-    """Check and load the weights files a change names; WeightsError if one does not load.
+    """Refuse (WeightsError) a changed weights file that is no torch zip: reads its directory.
 
-    So a file that exists but is truncated, corrupt or of another model is refused when set.
+    The executor never waits for a file: one that another process holds a lease on (opening it
+    would wait for that process) is checked when it loads. The full check (CRC, unpickling,
+    the model's shapes) is the load's, off the executor.
     """
-    if changes.get('featnet_weights'):
-        FeatNet.load(changes['featnet_weights'])
-    if changes.get('skd_weights'):
-        SkdNet.load(changes['skd_weights'])
-    if changes.get('skd_fast_weights'):
-        SkdFastNet.load(changes['skd_fast_weights'])
+    for name in WEIGHTS_FIELDS:
+        path = changes.get(name)
+        if not path:
+            continue
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        except BlockingIOError:
+            continue
+        except OSError as exc:
+            raise WeightsError(f'{path}: cannot be opened ({exc.strerror})') from None
+        with os.fdopen(fd, 'rb') as stream:
+            try:
+                with zipfile.ZipFile(stream) as archive:
+                    records = archive.namelist()
+            except (zipfile.BadZipFile, OSError) as exc:
+                raise WeightsError(
+                    f'{path}: not a torch weights file (no readable zip: {exc})'
+                ) from None
+        if not any(record.endswith('/data.pkl') for record in records):
+            raise WeightsError(f'{path}: not a torch weights file (no data.pkl record)')
 
 
 def _fmt(value: Any) -> str:

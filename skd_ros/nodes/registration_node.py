@@ -20,6 +20,10 @@ The diagnostics name ``map_frame`` and the ``pose_source`` of each output.
 
 What each state owns: inactive (``on_configure``): the validated OdometryConfig, the chain and the
 lifecycle publishers; active (``on_activate``): the subscriptions and the worker thread.
+
+Parameters are validated by ``OdometryConfig.validate`` on the executor; the worker applies an
+accepted runtime change before its next scan. The map file loads, and the map is saved, on the
+main thread, off the executor: the node answers lifecycle and parameter requests meanwhile.
 """
 
 from __future__ import annotations
@@ -29,11 +33,9 @@ from collections import OrderedDict
 from typing import Any
 
 import numpy as np
-import rclpy.parameter
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, TransformStamped, Vector3
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
@@ -47,10 +49,10 @@ from skd_ros.mapping.localise import Localiser
 from skd_ros.mapping.map_file import load_map, save_map
 from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nodes.common import (
+    ParameterBinding,
+    ParameterSpec,
     ScanNode,
     ScanStats,
-    Worker,
-    check_reliability,
     diagnostic_array,
     input_qos,
     monotonic_ms,
@@ -58,58 +60,145 @@ from skd_ros.nodes.common import (
     spin,
 )
 from skd_ros.nodes.messages import descriptors_from_cloud
-from skd_ros.nodes.odometry import OdometryChain, OdometryConfig, OdometryConfigError, Step
+from skd_ros.nodes.odometry import OdometryChain, OdometryConfig, Step
 from skd_ros.registration import RansacConfig
 
 NODE_NAME = 'skd_registration'
 WARN_THROTTLE_S = 5.0
 RAW_CLOUDS_KEPT = 10
-COUNTERS = ('received', 'registered', 'failed', 'dropped', 'malformed', 'icp_skipped', 'errors')
+COUNTERS = (
+    'received',
+    'registered',
+    'failed',
+    'dropped',
+    'malformed',
+    'icp_skipped',
+    'errors',
+    'rebuild_failures',
+)
+_DEFAULTS = OdometryConfig()
 
 RANSAC_PARAMETERS = {
-    'inlier_threshold': 'RANSAC inlier threshold, metres (protocol: 1.0)',
-    'confidence': 'RANSAC confidence for the adaptive trial count (protocol: 0.99)',
-    'min_iterations': 'RANSAC minimum trials (protocol: 10)',
-    'max_iterations': 'RANSAC maximum trials (protocol: 10000)',
-    'seed': 'RANSAC random seed',
+    'inlier_threshold': ParameterSpec(
+        _DEFAULTS.ransac.inlier_threshold, 'RANSAC inlier threshold, metres (protocol: 1.0)'
+    ),
+    'confidence': ParameterSpec(
+        _DEFAULTS.ransac.confidence,
+        'RANSAC confidence for the adaptive trial count (protocol: 0.99)',
+    ),
+    'min_iterations': ParameterSpec(
+        _DEFAULTS.ransac.min_iterations, 'RANSAC minimum trials (protocol: 10)'
+    ),
+    'max_iterations': ParameterSpec(
+        _DEFAULTS.ransac.max_iterations, 'RANSAC maximum trials (protocol: 10000)'
+    ),
+    'seed': ParameterSpec(_DEFAULTS.ransac.seed, 'RANSAC random seed'),
 }
 ODOMETRY_PARAMETERS = {
-    'solver': "matches -> pose: 'ransac' (the protocol's) or 'kiss_matcher' (its GNC-TLS solver)",
-    'mutual': 'keep only mutual nearest-neighbour descriptor matches',
-    'min_inliers': 'a registration with fewer inliers is a failure',
-    'min_inlier_ratio': 'a registration with a lower inlier ratio is a failure',
-    'min_keypoint_overlap': (
+    'solver': ParameterSpec(
+        _DEFAULTS.solver,
+        "matches -> pose: 'ransac' (the protocol's) or 'kiss_matcher' (its GNC-TLS solver)",
+    ),
+    'mutual': ParameterSpec(
+        _DEFAULTS.mutual, 'keep only mutual nearest-neighbour descriptor matches'
+    ),
+    'min_inliers': ParameterSpec(
+        _DEFAULTS.min_inliers, 'a registration with fewer inliers is a failure'
+    ),
+    'min_inlier_ratio': ParameterSpec(
+        _DEFAULTS.min_inlier_ratio, 'a registration with a lower inlier ratio is a failure'
+    ),
+    'min_keypoint_overlap': ParameterSpec(
+        _DEFAULTS.min_keypoint_overlap,
         'a registration moving fewer of the keypoints within 0.5 m of reference keypoints is a '
-        'failure'
+        'failure',
     ),
-    'min_cloud_overlap': (
-        'icp_refine: a registration moving fewer of the scan voxels within 0.3 m of the reference '
-        'cloud is a failure'
+    'min_cloud_overlap': ParameterSpec(
+        _DEFAULTS.min_cloud_overlap,
+        'icp_refine: a registration moving fewer of the scan voxels within 0.3 m of the '
+        'reference cloud is a failure',
     ),
-    'on_failure': "pose of a failed scan: 'hold' (previous pose) or 'constant_velocity'",
-    'max_failures': 're-anchor the reference at the current scan after this many failures',
-    'match_to': "register each scan to the 'previous' scan or to the current 'keyframe'",
-    'keyframe_distance': 'keyframe mode: new keyframe after this translation, metres',
-    'keyframe_angle_deg': 'keyframe mode: new keyframe after this rotation, degrees',
-    'icp_refine': 'refine with ICP on the raw clouds (subscribes to points)',
-    'icp_max_distance': 'ICP correspondence distance, metres',
-    'icp_voxel_size': 'voxel size for the raw clouds before ICP, metres',
+    'on_failure': ParameterSpec(
+        _DEFAULTS.on_failure,
+        "pose of a failed scan: 'hold' (previous pose) or 'constant_velocity'",
+    ),
+    'max_failures': ParameterSpec(
+        _DEFAULTS.max_failures,
+        're-anchor the reference at the current scan after this many failures',
+    ),
+    'match_to': ParameterSpec(
+        _DEFAULTS.match_to,
+        "register each scan to the 'previous' scan or to the current 'keyframe'",
+    ),
+    'keyframe_distance': ParameterSpec(
+        _DEFAULTS.keyframe_distance, 'keyframe mode: new keyframe after this translation, metres'
+    ),
+    'keyframe_angle_deg': ParameterSpec(
+        _DEFAULTS.keyframe_angle_deg, 'keyframe mode: new keyframe after this rotation, degrees'
+    ),
+    'icp_refine': ParameterSpec(
+        _DEFAULTS.icp_refine,
+        'refine with ICP on the raw clouds (subscribes to points)',
+        read_only=True,
+    ),
+    'icp_max_distance': ParameterSpec(
+        _DEFAULTS.icp_max_distance, 'ICP correspondence distance, metres'
+    ),
+    'icp_voxel_size': ParameterSpec(
+        _DEFAULTS.icp_voxel_size, 'voxel size for the raw clouds before ICP, metres'
+    ),
 }
-READ_ONLY = {'icp_refine'}
-MAP_PARAMETERS = {
-    'mapping': (False, 'keep keyframes in a keypoint map and close loops (skd_ros.mapping)'),
-    'map_file': ('', 'localise every scan in this saved map (.mcap), with no initial guess'),
-    'map_save_path': ('', 'mapping: write the map here (.mcap) on deactivation'),
-    'map_frame': ('map', 'frame of skd/map/pose, skd/map/odometry and the map'),
+PARAMETERS = {
+    **RANSAC_PARAMETERS,
+    **ODOMETRY_PARAMETERS,
+    'odom_frame': ParameterSpec('odom', 'frame of the published poses'),
+    'base_frame': ParameterSpec('', 'child frame of the odometry; empty: the input frame'),
+    'qos_reliability': ParameterSpec(
+        'reliable', "descriptors QoS: 'reliable' or 'best_effort'", read_only=True
+    ),
+    'points_qos_reliability': ParameterSpec(
+        'best_effort',
+        "raw points QoS (icp_refine): 'best_effort' (sensor data) or 'reliable'",
+        read_only=True,
+    ),
+    'mapping': ParameterSpec(
+        False,
+        'keep keyframes in a keypoint map and close loops (skd_ros.mapping)',
+        read_only=True,
+    ),
+    'map_file': ParameterSpec(
+        '', 'localise every scan in this saved map (.mcap), with no initial guess', read_only=True
+    ),
+    'map_save_path': ParameterSpec(
+        '', 'mapping: write the map here (.mcap) on deactivation', read_only=True
+    ),
+    'map_frame': ParameterSpec(
+        'map', 'frame of skd/map/pose, skd/map/odometry and the map', read_only=True
+    ),
+    'qos_depth': ParameterSpec(5, 'input and output QoS history depth', read_only=True),
+    'publish_tf': ParameterSpec(
+        True, 'publish odom -> base on /tf (needs tf2_msgs)', read_only=True
+    ),
+    'autostart': ParameterSpec(True, 'configure and activate on start', read_only=True),
 }
+
+
+def odometry_config(values: dict[str, Any]) -> OdometryConfig:
+    """Return the validated OdometryConfig of RANSAC and odometry parameter values."""
+    values = dict(values)
+    ransac = RansacConfig(**{name: values.pop(name) for name in RANSAC_PARAMETERS})
+    config = OdometryConfig(ransac=ransac, **values)
+    config.validate()
+    return config
 
 
 class RegistrationNode(ScanNode):
     """Lifecycle odometry node: ``skd/descriptors`` -> ``skd/odometry``, ``skd/pose``, /tf."""
 
+    RELIABILITY_PARAMETERS = ('qos_reliability', 'points_qos_reliability')
+
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         self._chain: OdometryChain | None = None
-        self._config: OdometryConfig | None = None
         self._inputs: list[Any] = []
         self._raw: OrderedDict[tuple[int, int], PointCloud2] = OrderedDict()
         self._raw_lock = threading.Lock()
@@ -118,90 +207,17 @@ class RegistrationNode(ScanNode):
         self._mapper: Mapper | None = None
         self._localiser: Localiser | None = None
         super().__init__(node_name, **kwargs)
-        self._declare_parameters()
-        self.add_on_set_parameters_callback(self._validate_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
-
-    # ----------------------------------------------------------------- parameters
-    def _declare_parameters(self) -> None:
-        defaults = OdometryConfig()
-        for name, description in RANSAC_PARAMETERS.items():
-            self.declare_parameter(
-                name, getattr(defaults.ransac, name), ParameterDescriptor(description=description)
-            )
-        for name, description in ODOMETRY_PARAMETERS.items():
-            self.declare_parameter(
-                name,
-                getattr(defaults, name),
-                ParameterDescriptor(description=description, read_only=name in READ_ONLY),
-            )
-        strings = {
-            'odom_frame': ('odom', 'frame of the published poses'),
-            'base_frame': ('', 'child frame of the odometry; empty: the input frame'),
-            'qos_reliability': ('reliable', "descriptors QoS: 'reliable' or 'best_effort'"),
-            'points_qos_reliability': (
-                'best_effort',
-                "raw points QoS (icp_refine): 'best_effort' (sensor data) or 'reliable'",
-            ),
-        }
-        for name, (value, description) in strings.items():
-            read_only = name.endswith('qos_reliability')
-            self.declare_parameter(
-                name, value, ParameterDescriptor(description=description, read_only=read_only)
-            )
-        for name, (value, description) in MAP_PARAMETERS.items():
-            self.declare_parameter(
-                name, value, ParameterDescriptor(description=description, read_only=True)
-            )
-        for name, value, description in (
-            ('qos_depth', 5, 'input and output QoS history depth'),
-            ('publish_tf', True, 'publish odom -> base on /tf (needs tf2_msgs)'),
-            ('autostart', True, 'configure and activate on start'),
-        ):
-            self.declare_parameter(
-                name, value, ParameterDescriptor(description=description, read_only=True)
-            )
-
-    def _config_from(self, changes: dict[str, Any]) -> OdometryConfig:
-        """Return the OdometryConfig of the current parameters overlaid with ``changes``."""
-        names = list(RANSAC_PARAMETERS) + list(ODOMETRY_PARAMETERS)
-        values = {name: self.get_parameter(name).value for name in names}
-        values.update(changes)
-        ransac = RansacConfig(**{name: values.pop(name) for name in RANSAC_PARAMETERS})
-        return OdometryConfig(ransac=ransac, **values)
-
-    def _validate_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> Any:
-        """Reject a change that OdometryConfig.validate rejects, with its reason."""
-        changes = {
-            p.name: p.value
-            for p in parameters
-            if p.name in RANSAC_PARAMETERS or p.name in ODOMETRY_PARAMETERS
-        }
-        try:
-            self._config_from(changes).validate()
-        except OdometryConfigError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        return SetParametersResult(successful=True)
-
-    def _apply_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> None:
-        """Apply accepted changes from the next scan (the chain reads its config per scan)."""
-        if self._chain is not None:
-            self._chain.config = self._config = self._config_from({})
+        self._binding = ParameterBinding(
+            self, PARAMETERS, [*RANSAC_PARAMETERS, *ODOMETRY_PARAMETERS], odometry_config
+        )
 
     # ----------------------------------------------------------------- lifecycle
-    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Validate the parameters, create the chain and the publishers."""
-        try:
-            for name in ('qos_reliability', 'points_qos_reliability'):
-                check_reliability(name, self.get_parameter(name).value)
-            config = self._config_from({})
-            self._chain = OdometryChain(config)
-            self._configure_map(config)
-        except ValueError as exc:  # OdometryConfigError, bad QoS names, MapError
-            self._chain = self._mapper = self._localiser = None
-            self.get_logger().error(f'configure failed: {exc}')
-            return TransitionCallbackReturn.FAILURE
-        self._config = config
+    def _build(self, config: OdometryConfig) -> None:
+        """Create the chain, and the map (loaded from ``map_file``); off the executor."""
+        self._chain = OdometryChain(config)
+        self._configure_map(config)
+
+    def _create_outputs(self) -> None:
         qos = output_qos(self.get_parameter('qos_depth').value)
         self._outputs = {
             'odometry': self.create_lifecycle_publisher(Odometry, 'skd/odometry', qos),
@@ -222,8 +238,6 @@ class RegistrationNode(ScanNode):
             )
         if self.get_parameter('publish_tf').value:
             self._create_tf_publisher()
-        self.get_logger().info(f'configured: {config}')
-        return TransitionCallbackReturn.SUCCESS
 
     def _configure_map(self, config: OdometryConfig) -> None:
         """Start a keypoint map (``mapping``) or load one to localise in (``map_file``)."""
@@ -256,7 +270,7 @@ class RegistrationNode(ScanNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start the worker and subscribe to the descriptors (and raw points for ICP)."""
-        self._worker = Worker(f'{self.get_name()}_worker', self._process, self.loop_runner)
+        self._start_worker()
         qos = input_qos(
             self.get_parameter('qos_reliability').value, self.get_parameter('qos_depth').value
         )
@@ -275,7 +289,7 @@ class RegistrationNode(ScanNode):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop listening, wait for the scan in progress, save the map (``map_save_path``)."""
         self._release_active()
-        self._save_map()
+        self._off_executor(self._save_map)
         return super().on_deactivate(state)
 
     def _save_map(self) -> None:
@@ -309,6 +323,10 @@ class RegistrationNode(ScanNode):
         self._destroy_outputs()
         self._chain = self._config = self._tf_message = None
         self._mapper = self._localiser = None
+
+    def _reconfigure(self, config: OdometryConfig) -> None:
+        """Worker thread: apply an accepted change (the chain reads its config per scan)."""
+        self._chain.config = self._config = config
 
     # ----------------------------------------------------------------- scans
     def _on_points(self, msg: PointCloud2) -> None:
