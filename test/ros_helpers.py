@@ -6,6 +6,7 @@ developers running at the same time on this machine do not see each other's topi
 
 from __future__ import annotations
 
+import fcntl
 import os
 import random
 import signal
@@ -17,13 +18,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import pytest
 import rclpy
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from rcl_interfaces.srv import SetParameters
+from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
+from rclpy.parameter import Parameter, parameter_value_to_python
 
 BIN = Path(sys.executable).parent
 LOG_DIR = Path(__file__).resolve().parents[1] / 'build' / 'test_logs'
@@ -179,16 +181,94 @@ class LifecycleClient:
             return False
         return bool(self._tester.spin_until(lambda: self.state() == label, timeout))
 
-    def state(self) -> str:
-        """Return the target's current state label ('unconfigured', 'inactive', 'active', ...)."""
-        answer = self._tester.call(self._get, GetState.Request(), resend_s=5.0)
+    def state(self, timeout: float = 30.0) -> str:
+        """Return the target's current state label ('unconfigured', 'inactive', 'active', ...).
+
+        Fails the test when no answer comes within ``timeout`` s.
+        """
+        answer = self._tester.call(self._get, GetState.Request(), timeout, resend_s=5.0)
         return answer.current_state.label
 
     def change(self, transition: str, timeout: float = 60.0) -> bool:
         """Trigger ``transition`` (a TRANSITIONS key); return whether it succeeded."""
+        return self._tester.call(self._change, self._request(transition), timeout).success
+
+    def change_async(self, transition: str) -> Any:
+        """Ask for ``transition`` without waiting; return the future of the answer."""
+        assert self._change.wait_for_service(timeout_sec=30.0), 'no change_state service'
+        return self._change.call_async(self._request(transition))
+
+    @staticmethod
+    def _request(transition: str) -> ChangeState.Request:
         request = ChangeState.Request()
         request.transition.id = TRANSITIONS[transition]
-        return self._tester.call(self._change, request, timeout).success
+        return request
+
+
+class ParameterClient:
+    """The get/set parameter services of one node, over clients kept for the whole test.
+
+    Kept, because a fresh client's first answers can be lost while discovery matches it.
+    """
+
+    def __init__(self, tester: RosTester, target: str) -> None:
+        self._tester = tester
+        self._get = tester.node.create_client(GetParameters, f'/{target}/get_parameters')
+        self._set = tester.node.create_client(SetParameters, f'/{target}/set_parameters')
+
+    def get(self, *names: str, timeout: float = 30.0) -> list[Any]:
+        """Return the values of ``names``; fail the test when no answer comes in ``timeout`` s."""
+        request = GetParameters.Request(names=list(names))
+        answer = self._tester.call(self._get, request, timeout, resend_s=5.0)
+        return [parameter_value_to_python(value) for value in answer.values]
+
+    def set(self, timeout: float = 30.0, **values: Any) -> list[Any]:
+        """Set parameters; return their SetParametersResults (fail after ``timeout`` s)."""
+        request = SetParameters.Request()
+        request.parameters = [
+            Parameter(name, value=value).to_parameter_msg() for name, value in values.items()
+        ]
+        return list(self._tester.call(self._set, request, timeout).results)
+
+
+class FileLease:
+    """A write lease on a file: another process's open() of it waits until :meth:`release`.
+
+    (Or until the kernel breaks the lease: /proc/sys/fs/lease-break-time, 45 s by default.)
+    This makes a node's file load slow, deterministically, without touching the node;
+    :meth:`opened` says whether some process has tried to open the file since.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._path = path
+        self._fd: int | None = None
+        self._sigio: Any = None
+
+    def __enter__(self) -> FileLease:
+        if int(Path('/proc/sys/fs/lease-break-time').read_text()) < 30:
+            pytest.skip('the kernel breaks file leases in under 30 s here')
+        self._sigio = signal.signal(signal.SIGIO, signal.SIG_IGN)  # the lease-break notice
+        self._fd = os.open(self._path, os.O_RDONLY)
+        try:
+            fcntl.fcntl(self._fd, fcntl.F_SETLEASE, fcntl.F_WRLCK)
+        except OSError as exc:
+            self.release()
+            pytest.skip(f'no file leases on {self._path}: {exc}')
+        return self
+
+    def opened(self) -> bool:
+        """Whether another process has tried to open the file (the lease is being broken)."""
+        return fcntl.fcntl(self._fd, fcntl.F_GETLEASE) != fcntl.F_WRLCK
+
+    def release(self) -> None:
+        """Give the lease up: a waiting open() goes on."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+            signal.signal(signal.SIGIO, self._sigio)
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
 
 
 def weights_path(tmp_dir: Path) -> Path:

@@ -7,7 +7,9 @@ parameters, bad inputs, and the lifecycle driven through its services.
 from __future__ import annotations
 
 import array
+import shutil
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,9 @@ pytest.importorskip('rclpy')
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from ros_helpers import (  # noqa: E402
+    FileLease,
     LifecycleClient,
+    ParameterClient,
     RosTester,
     node_process,
     random_domain,
@@ -31,12 +35,12 @@ from std_msgs.msg import Header  # noqa: E402
 
 from skd_ros.cloud import create_cloud, points_from_xyz, read_points  # noqa: E402
 from skd_ros.nodes.messages import descriptor_fields, descriptors_from_cloud  # noqa: E402
-from skd_ros.pipeline import PipelineConfig  # noqa: E402
 
 K = 128
 ROS_BUILTIN = {'use_sim_time', 'start_type_description_service'}  # every rclpy node has them
 START_TIMEOUT_S = 120.0  # torch import + model load on a busy 2-core machine
 SCAN_TIMEOUT_S = 30.0
+ANSWER_S = 2.0  # a lifecycle or parameter request is answered within this, even while loading
 COMMON_ARGS = ['-p', f'num_keypoints:={K}', '-p', 'num_candidates:=1024', '-p', 'max_points:=8192']
 
 
@@ -242,42 +246,112 @@ def _rss_mb(pid: int) -> float:
     raise AssertionError(f'no VmRSS for pid {pid}')
 
 
-def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans):
-    """Scans at 20 Hz to a slower detector: drops counted, newest processed, memory bounded."""
+def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans, weights, tmp_path):
+    """A burst while the worker is provably busy: drops counted, newest processed, bounded.
+
+    The worker is held in a pipeline rebuild (its weights file leased here, so its open waits)
+    while the burst arrives: of the scan in its hands and the burst, all but that scan and the
+    newest are dropped, whatever the machine's speed. The node answers meanwhile.
+    """
     probe, process = detector
-    # the paper's SKD at 8192 candidates: far slower than 20 Hz on any CPU we test on, which
-    # the default detector (skd_fast) at the test settings is not
-    results = probe.tester.set_parameters('skd_detector', detector='skd', num_candidates=8192)
-    assert all(r.successful for r in results), results
-    try:
-        _burst_against_a_slower_detector(probe, process, scans)
-    finally:
-        probe.tester.set_parameters(
-            'skd_detector', detector=PipelineConfig.detector, num_candidates=1024
-        )
-
-
-def _burst_against_a_slower_detector(probe, process, scans) -> None:
+    held = tmp_path / 'featnet_held.pt'
+    shutil.copyfile(weights, held)
+    lifecycle = LifecycleClient(probe.tester, 'skd_detector')
+    parameters = ParameterClient(probe.tester, 'skd_detector')
     assert probe.request(cloud(scans[0][0])), read_log('detector')  # warm: the model has run
+    assert parameters.get('featnet_weights') == [str(weights)]
+    # The executor never waits for a weights file: a set is answered while the file is held.
+    with FileLease(held):
+        (result,) = parameters.set(timeout=ANSWER_S, featnet_weights=str(held))
+    assert result.successful, result.reason
+    try:
+        _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, parameters)
+    finally:
+        parameters.set(featnet_weights=str(weights))
+
+
+def _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, parameters) -> None:
     probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up: a fresh baseline
     received = probe.wait_counter('received', 1)
     dropped = probe.wait_counter('dropped', 0)
     rss_before = _rss_mb(process.pid)
     burst = 60  # 3 s of scans at 20 Hz, each ~3 MB: an unbounded queue would hold ~180 MB
-    stamps = []
-    for i in range(burst):
-        stamps.append(probe.publish(cloud(scans[i % 2][0])))
-        probe.tester.spin_until(lambda: False, 0.05)
+    with FileLease(held) as lease:
+        first = probe.publish(cloud(scans[1][0]))  # the worker takes it, rebuilds, waits
+        assert probe.tester.spin_until(lease.opened, SCAN_TIMEOUT_S), read_log('detector')
+        assert lifecycle.state(timeout=ANSWER_S) == 'active'
+        assert parameters.get('featnet_weights', timeout=ANSWER_S) == [str(held)]
+        stamps = []
+        for i in range(burst):
+            stamps.append(probe.publish(cloud(scans[i % 2][0])))
+            probe.tester.spin_until(lambda: False, 0.05)
+        _wait_until_steady(probe, 'received')  # every scan that arrives arrives before the let-go
+        assert probe.output(first) is None, 'the worker was to be busy'
     last = probe.wait_output(stamps[-1], timeout=60.0)
     assert last, read_log('detector')  # the newest scan is always processed
     probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up with the burst
     new_received = probe.counter('received') - received
     new_drops = probe.counter('dropped') - dropped
-    outputs = {stamp_of(m) for m in probe.keypoints} & set(stamps)
+    outputs = {stamp_of(m) for m in probe.keypoints} & {first, *stamps}
     assert new_received > burst // 2, new_received  # reliable QoS: most of the burst arrives
-    assert new_drops >= 1, 'a detector slower than 20 Hz must drop scans'
-    assert len(outputs) + new_drops == new_received, (len(outputs), new_drops, new_received)
+    assert outputs == {first, stamps[-1]}, sorted(outputs)
+    assert new_drops == new_received - 2, (new_drops, new_received)
     assert _rss_mb(process.pid) - rss_before < 150.0
+
+
+def _wait_until_steady(probe, counter: str, quiet_s: float = 2.5, timeout: float = 20.0) -> None:
+    """Spin until a diagnostics counter has not changed for ``quiet_s`` (reports come at 1 Hz)."""
+    value, since = probe.counter(counter), time.monotonic()
+    deadline = since + timeout
+    while time.monotonic() < deadline and time.monotonic() - since < quiet_s:
+        probe.tester.spin_until(lambda: False, 0.25)
+        if probe.counter(counter) != value:
+            value, since = probe.counter(counter), time.monotonic()
+
+
+def test_the_node_answers_while_it_loads_its_weights(tester, weights, scans, tmp_path):
+    """A configure that waits for its weights file: get_state and parameters still answer.
+
+    A parameter set during the load is applied from the first scan.
+    """
+    held = tmp_path / 'featnet_held.pt'
+    shutil.copyfile(weights, held)
+    name = 'skd_detector_slow'
+    args = [
+        *COMMON_ARGS,
+        '-p', 'autostart:=false',
+        '-p', f'featnet_weights:={held}',
+        '-p', 'qos_reliability:=reliable',
+        '-r', f'__node:={name}',
+        '-r', 'points:=/slow/points',
+        '-r', 'skd/keypoints:=/slow/keypoints',
+        '-r', 'skd/descriptors:=/slow/descriptors',
+    ]  # fmt: skip
+    with node_process('skd_detector', args, 'detector_slow'):
+        lifecycle = LifecycleClient(tester, name)
+        parameters = ParameterClient(tester, name)
+        assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S), read_log('detector_slow')
+        assert parameters.get('num_keypoints') == [K]
+        probe = Probe(tester, '/slow/points', name)
+        probe.keypoints = tester.inbox(PointCloud2, '/slow/keypoints')
+        probe.descriptors = tester.inbox(PointCloud2, '/slow/descriptors')
+        with FileLease(held) as lease:
+            configure = lifecycle.change_async('configure')
+            # the load has begun, and waits for the file
+            assert tester.spin_until(lease.opened, SCAN_TIMEOUT_S), read_log('detector_slow')
+            for _ in range(3):
+                assert lifecycle.state(timeout=ANSWER_S) == 'configuring'
+            assert parameters.get('featnet_weights', timeout=ANSWER_S) == [str(held)]
+            (result,) = parameters.set(timeout=ANSWER_S, num_keypoints=40)
+            assert result.successful, result.reason
+            assert not configure.done()
+        assert tester.spin_until(configure.done, START_TIMEOUT_S), read_log('detector_slow')
+        assert configure.result().success, read_log('detector_slow')
+        assert lifecycle.state() == 'inactive'
+        assert lifecycle.change('activate')
+        output = probe.request(cloud(scans[0][0]))
+        assert output, read_log('detector_slow')
+        assert output[0].width == 40  # the change made while loading
 
 
 def test_lifecycle_through_services(tester, weights, scans):

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skd_ros.mapping.map_file import load_map
+from skd_ros.mapping.keyframes import Keyframe, KeypointMap
+from skd_ros.mapping.map_file import load_map, save_map
 from skd_ros.nodes.messages import descriptors_cloud
 from skd_ros.pipeline import Pipeline
 from skd_ros.registration import pose_errors
@@ -17,6 +18,7 @@ from skd_ros.sim import Sequence, SequenceConfig
 
 START_TIMEOUT_S = 120.0
 SCAN_TIMEOUT_S = 60.0
+ANSWER_S = 2.0  # a lifecycle or parameter request is answered within this, even while loading
 WORLD = dict(sensor='vlp16', world='construction', rig='handheld', world_seed=27101,
              rate_hz=1.0, pose_frame='world')  # fmt: skip
 
@@ -123,5 +125,50 @@ def test_a_saved_map_relocalises_a_restarted_node_and_a_bad_one_is_refused(tmp_p
             assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S)
             assert tester.spin_until(lambda: 'broken.mcap' in ros.read_log('map_bad'), 30.0)
             assert lifecycle.state() == 'unconfigured'  # still up, answering
+    finally:
+        tester.close()
+
+
+def _random_map(keyframes: int = 8, k: int = 64) -> KeypointMap:
+    """Return a small map of random keypoints along a line: enough to load and localise in."""
+    rng = np.random.default_rng(5)
+    keypoint_map = KeypointMap()
+    for n in range(keyframes):
+        pose = np.eye(4)
+        pose[0, 3] = 2.0 * n
+        descriptor = rng.normal(size=(k, 32))
+        keypoint_map.add(Keyframe(10**9 * (n + 1), 'lidar', pose, rng.uniform(-20, 20, (k, 3)),
+                                  rng.uniform(size=k), descriptor / np.linalg.norm(
+                                      descriptor, axis=1, keepdims=True)))  # fmt: skip
+    return keypoint_map
+
+
+def test_the_node_answers_while_autostart_loads_its_map(tmp_path):
+    """The map file is held (leased) while autostart loads it: get_state and parameters answer."""
+    ros = _ros()
+    map_path = save_map(_random_map(), tmp_path / 'held.mcap')
+    tester = ros.RosTester(ros.random_domain(), 'map_load_tester')
+    args = ['-p', f'map_file:={map_path}', '-p', 'publish_tf:=false']
+    try:
+        with (
+            ros.FileLease(map_path) as lease,
+            ros.node_process('skd_registration', args, 'map_held'),
+        ):
+            lifecycle = ros.LifecycleClient(tester, 'skd_registration')
+            parameters = ros.ParameterClient(tester, 'skd_registration')
+            # autostart's load has begun, and waits for the file
+            assert tester.spin_until(lease.opened, START_TIMEOUT_S), ros.read_log('map_held')
+            assert lifecycle.state() == 'configuring'  # the first answer, after discovery
+            assert parameters.get('map_file') == [str(map_path)]
+            for _ in range(3):
+                assert lifecycle.state(timeout=ANSWER_S) == 'configuring'
+            assert parameters.get('map_file', timeout=ANSWER_S) == [str(map_path)]
+            (result,) = parameters.set(timeout=ANSWER_S, min_inliers=12)
+            assert result.successful, result.reason
+            assert 'localising in' not in ros.read_log('map_held')
+            lease.release()
+            assert lifecycle.wait_for('active', START_TIMEOUT_S), ros.read_log('map_held')
+            assert parameters.get('min_inliers') == [12]
+        assert 'localising in' in ros.read_log('map_held')
     finally:
         tester.close()
