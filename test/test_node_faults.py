@@ -253,8 +253,9 @@ def test_lifecycle_churn_under_a_live_stream_then_sigint_from_active(tester):
                 assert lifecycle.change('cleanup'), cycle
                 assert lifecycle.state() == 'unconfigured'
                 threads.append(thread_count(process.pid))
-            # No thread left per cycle (a leak grows; a short-lived thread is seen now and then).
-            assert min(threads[cycles // 2 :]) <= threads[0], threads
+            # No thread left per cycle: a leak grows every cycle; a short-lived thread is seen
+            # now and then, and the executor's pool starts its second thread when first needed.
+            assert min(threads[cycles // 2 :]) <= max(threads[: cycles // 2]), threads
             graph = tester.node.count_publishers
             assert tester.spin_until(lambda: graph(f'/{name}/keypoints') == 0, 30.0) is not None
             seen = len(probe.keypoints)
