@@ -275,7 +275,7 @@ def weights_path(tmp_dir: Path) -> Path:
     """Return the shipped 3DFeat-Net weights, or (until they ship) a seeded untrained model's.
 
     The node tests check plumbing and pose chaining, which do not need a trained descriptor;
-    an untrained 3DFeat-Net still registers simulated scans (see docs/RESULTS.md, Online nodes).
+    an untrained 3DFeat-Net still registers simulated scans.
     """
     from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, FeatNetConfig
 

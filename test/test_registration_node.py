@@ -321,7 +321,7 @@ def test_odometry_follows_the_simulated_drive(graph):
     # ... the RANSAC-only chain stays within half the distance travelled (a frozen pose fails),
     assert pose_errors(ransac, truth).rte_m < 0.5 * travelled
     # ... and with ICP on the raw clouds, 5 scans later it is within 0.25 m and 0.5 deg
-    # (measured: 0.06 m, 0.14 deg; docs/RESULTS.md, Online nodes).
+    # (measured: 0.06 m, 0.14 deg).
     errors = pose_errors(refined, truth)
     assert errors.rte_m < 0.25 and errors.rre_deg < 0.5, errors
     assert '/tf disabled' in ros.read_log('registration')

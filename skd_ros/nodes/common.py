@@ -7,8 +7,7 @@ one (a drop, counted); there is never more than one message waiting.
 
 Under :func:`spin` (the console scripts) the worker loop runs on the main thread and the executor
 on a thread of its own: PyTorch's OpenMP ops called from a thread other than the main one ran
-about half as fast on our 2-core CPU (``Pipeline.run`` 291 ms on the main thread, 538 ms on a
-``threading.Thread``; docs/RESULTS.md). A node used without :func:`spin` keeps a worker thread.
+about half as fast on a 2-core CPU. A node used without :func:`spin` keeps a worker thread.
 
 Parameters (:class:`ParameterBinding`): the executor only checks a change, cheaply; the worker
 builds an accepted one before its next scan. Loading files for a configuration (weights, a map)
