@@ -19,7 +19,14 @@ import torch
 
 pytest.importorskip('rclpy')
 from hostile import good_cloud, hostile_cloud  # noqa: E402
-from ros_helpers import LifecycleClient, RosTester, node_process, random_domain, read_log  # noqa: E402
+from ros_helpers import (  # noqa: E402
+    LifecycleClient,
+    ParameterClient,
+    RosTester,
+    node_process,
+    random_domain,
+    read_log,
+)
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 from test_detector_node import START_TIMEOUT_S, Probe  # noqa: E402
 
@@ -166,8 +173,12 @@ def test_runtime_parameters_are_refused_with_the_reason(active, tester, bad_weig
 def test_a_bad_weights_file_at_runtime_is_counted_and_the_running_pipeline_kept(
     active, tester, bad_weights
 ):
-    """Files that pass the executor's check fail the rebuild: counted, logged, pipeline kept."""
+    """Files that pass the executor's check fail the rebuild: counted, logged, pipeline kept.
+
+    The parameter reads back the weights in effect (the shipped ones: '') afterwards.
+    """
     probe, _, name = active
+    parameters = ParameterClient(tester, name)
     assert probe.request(good_cloud()), read_log(name)
     failures = probe.wait_counter('rebuild_failures', 0)
     try:
@@ -185,6 +196,7 @@ def test_a_bad_weights_file_at_runtime_is_counted_and_the_running_pipeline_kept(
             assert probe.wait_counter('rebuild_failures', failures) == failures, kind
             log = read_log(name)
             assert 'new parameters not applied' in log and reason in log, (kind, log)
+            assert parameters.get('featnet_weights') == [''], kind
     finally:
         tester.set_parameters(name, featnet_weights='')
 

@@ -91,7 +91,8 @@ class ParameterBinding:
     ``config_from`` (the config's own validation, ValueError) and ``check`` (the changed values,
     cheaply: a file's header, never its whole contents). An accepted change that touches
     ``config_names`` becomes the pending config, under a lock; the worker thread :meth:`take`-s
-    it before its next scan and builds what it needs there.
+    it before its next scan and builds what it needs there. A change whose build fails is
+    :meth:`revert`-ed: the parameters read back the configuration in effect.
     """
 
     def __init__(
@@ -107,7 +108,9 @@ class ParameterBinding:
         self._config_from = config_from
         self._check = check
         self._lock = threading.Lock()
-        self._pending: Any = None
+        self._pending: tuple[Any, dict[str, Any]] | None = None  # (config, its values)
+        self._taken: dict[str, Any] = {}  # the values of the change the worker took last
+        self._in_effect: dict[str, Any] = {}  # the values of the configuration in effect
         for name, spec in table.items():
             node.declare_parameter(name, spec.default, spec.descriptor())
         node.add_on_set_parameters_callback(self._validate)
@@ -121,13 +124,37 @@ class ParameterBinding:
         """
         with self._lock:
             self._pending = None
-        return self._config_from(self._values())
+        values = self._values()
+        config = self._config_from(values)
+        self._in_effect = self._taken = values
+        return config
 
     def take(self) -> Any:
         """Worker thread: return the config of the last accepted change not yet taken, or None."""
         with self._lock:
-            config, self._pending = self._pending, None
+            pending, self._pending = self._pending, None
+        if pending is None:
+            return None
+        config, self._taken = pending
         return config
+
+    def applied(self) -> None:
+        """Worker thread: the change last taken is in effect now."""
+        self._in_effect = self._taken
+
+    def revert(self) -> None:
+        """Worker thread: set back the parameters of a change whose build failed.
+
+        Only those still at the failed value: a change accepted since stays, and is built next.
+        """
+        back = [
+            Parameter(name, value=value)
+            for name, value in self._in_effect.items()
+            if self._taken.get(name) != value
+            and self._node.get_parameter(name).value == self._taken[name]
+        ]
+        if back:
+            self._node.set_parameters(back)
 
     def _values(self) -> dict[str, Any]:
         return {name: self._node.get_parameter(name).value for name in self._names}
@@ -151,9 +178,10 @@ class ParameterBinding:
         """Executor: make an accepted config change the pending config."""
         if not any(p.name in self._names for p in parameters):
             return
-        config = self._config_from(self._values())
+        values = self._values()
+        config = self._config_from(values)
         with self._lock:
-            self._pending = config
+            self._pending = config, values
         self._node.get_logger().info(
             'parameters changed: '
             + ', '.join(f'{p.name}={p.value}' for p in parameters)
@@ -430,7 +458,8 @@ class ScanNode(LifecycleNode):
     def _take_scan(self, item: tuple[Any, float]) -> None:
         """Worker thread: apply an accepted parameter change, then process the scan.
 
-        A change that cannot be built keeps the previous configuration (counted, logged).
+        A change that cannot be built keeps the previous configuration (counted, logged) and
+        its parameters are set back to the values in effect.
         """
         config = self._binding.take()
         if config is not None and config != self._config:
@@ -442,6 +471,11 @@ class ScanNode(LifecycleNode):
                     'new parameters not applied, keeping the previous configuration: '
                     f'{type(exc).__name__}: {exc}'
                 )
+                self._binding.revert()
+            else:
+                self._binding.applied()
+        elif config is not None:
+            self._binding.applied()
         self._process(item)
 
     def _stop_worker(self) -> None:
