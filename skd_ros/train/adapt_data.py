@@ -520,9 +520,8 @@ def spread_order(pairs: PairTransforms) -> list[tuple[int, int]]:
     The pairs' scans, in recording order, are ranked coarse to fine (the first, then every
     2^L-th, then those halfway between, ...); a pair comes when its later-ranked scan does. Any
     prefix of the order spans the recording at the density it could afford, where the pairs'
-    own order (by first scan) would cover its start alone (session 12, a 300-scan walk on a
-    slow CPU: 243 training pairs cached, all of them among the first half of its training
-    scans).
+    own order (by first scan) would cover its start alone (on a slow CPU, a 300-scan walk's
+    cache held 243 training pairs, all among the first half of its training scans).
     """
     scans = sorted({n for pair in pairs for n in pair})
     coarseness = [len(scans).bit_length()]  # the first scan, then by trailing zero bits
