@@ -5,9 +5,11 @@ The bags are real rosbag2 mcap files written by skd_simulate or BagWriter and re
 the project's readers; training runs real steps (few, on small clouds: TINY).
 """
 
+import functools
 import json
 import math
 import shutil
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,10 +87,13 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     assert 'interrupted' in message and '--resume' in message
     assert not out.exists(), 'an interrupted run never looks complete'
     state = json.loads((partial / 'state.json').read_text())
-    assert state['done'] == ['featnet', 'skd_cache']
+    assert state['done'] == ['data', 'baseline', 'featnet', 'skd_cache']
+    assert state['minutes']['skd'] > 0, 'the interrupted stage keeps its minutes'
     assert state['featnet_choice']['kept'] in ('shipped', 'fine-tuned')
     assert (partial / 'featnet' / 'checkpoint.pt').is_file()
     featnet_log = (partial / 'featnet' / 'log.jsonl').read_text()
+    baseline = (partial / adapt.BASELINE_FILE).read_text()
+    assert len(baseline.splitlines()) == 2 * 4, '2 held-out pairs x 3 learned + 1 classical'
     assert 'exists' in _adapt_fails([walk, '--out', str(out), *TINY])  # neither flag
 
     monkeypatch.undo()
@@ -100,6 +105,7 @@ def test_adapt_end_to_end_interrupted_and_resumed(walk, tmp_path, monkeypatch):
     steps = [json.loads(line)['step'] for line in featnet_log.splitlines()]
     assert steps in ([1], [1, 2]), 'at most --featnet-steps, fewer when its minutes run out'
     assert (out / 'featnet' / 'log.jsonl').read_text() == featnet_log, 'not run again'
+    assert (out / adapt.BASELINE_FILE).read_text() == baseline, 'not evaluated again'
 
     # the weights load in the pipeline: SKD trained for this 3DFeat-Net, the student from SKD
     weights = {
@@ -247,13 +253,15 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
-    def shipped(config, work, data, state):
-        for run, weights in (('featnet', DEFAULT_WEIGHTS), ('skd', DEFAULT_SKD_WEIGHTS),
-                             ('fast', DEFAULT_FAST_WEIGHTS)):  # fmt: skip
-            (work / run).mkdir()
-            shutil.copyfile(weights, work / run / weights.name)
+    def shipped(run, deadline):
+        work, state = run.work, run.state
+        for folder, weights in (('featnet', DEFAULT_WEIGHTS), ('skd', DEFAULT_SKD_WEIGHTS),
+                                ('fast', DEFAULT_FAST_WEIGHTS)):  # fmt: skip
+            (work / folder).mkdir()
+            shutil.copyfile(weights, work / folder / weights.name)
         (work / 'featnet' / 'log.jsonl').write_text('')
         shutil.copyfile(DEFAULT_WEIGHTS, work / 'featnet.pt')
+        state['skd_pairs'] = 0
         state['featnet_choice'] = {
             'val_pairs': 1,
             'kept': 'shipped',
@@ -261,10 +269,12 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
             'guard': {'skd_ms': {'shipped': 0.3, 'fine-tuned': 0.3}, 'skd_floor': 0.285},
         }
         state['fast_guard'] = {'ms': {'shipped': 0.3, 'start': 0.3}, 'floor': 0.285}
-        return 0
+
+    def stages(stage):
+        return lambda run: [adapt.Stage('train', functools.partial(stage, run), 1.0)]
 
     monkeypatch.setattr(adapt_data, 'kiss_icp_poses', no_kiss_icp)
-    monkeypatch.setattr(adapt, '_train', interrupt)
+    monkeypatch.setattr(adapt, '_training_stages', stages(interrupt))
     assert 'interrupted' in _adapt_fails(args)
     partial = tmp_path / 'adapted.partial'
     with np.load(partial / 'odometry.npz') as saved:
@@ -276,7 +286,7 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
     assert 'started without the ICP refinement' in message and '--no-refine' in message
     assert partial.is_dir() and not out.exists()
 
-    monkeypatch.setattr(adapt, '_train', shipped)
+    monkeypatch.setattr(adapt, '_training_stages', stages(shipped))
     train_main(['adapt', *args, '--resume'])
     results = json.loads((out / 'results.json').read_text())
     assert results['poses'] == results['config']['poses'] == str(poses_file)
@@ -450,3 +460,78 @@ def test_forgetting_guard_holds_a_fine_tune_at_its_floor(walk, tmp_path):
         assert kept == (best['step'] if floor == 0.0 else 0)
         if floor == 0.0:  # after the resume a step beat the start: the loop had to judge it
             assert max(row['val_ms'] for row in scored[9:]) > scored[0]['val_ms']
+
+
+def test_the_stage_runner_resumes_after_the_finished_stages_within_the_budget(capsys):
+    """A resumed run skips the finished stages (the every-run one excepted) and gets what is left.
+
+    10 minutes, of which data and baseline spent 3 and the report reserves 1 (its estimate):
+    the training stages share 6, a quarter to ``a`` and the rest (and what ``a`` left) to
+    ``b``, which, interrupted after 2 minutes, gets the 4 left on resume.
+    """
+    calls: list[tuple[str, float]] = []
+    saved: list[dict] = []
+
+    def stage(name: str, interrupt: bool = False):
+        def run(deadline: float) -> None:
+            calls.append((name, (deadline - time.monotonic()) / 60))
+            if interrupt:
+                raise KeyboardInterrupt
+
+        return run
+
+    def stages(interrupt: bool) -> list:
+        return [
+            adapt.Stage('data', stage('data'), every_run=True),
+            adapt.Stage('baseline', stage('baseline')),
+            adapt.Stage('a', stage('a'), 0.25),
+            adapt.Stage('b', stage('b', interrupt), 0.75),
+            adapt.Stage('report', stage('report'), estimate=lambda: 1.0),
+        ]
+
+    state = {'done': [], 'minutes': {'data': 2.0, 'baseline': 1.0}}
+    runner = adapt.StageRunner(state, lambda: saved.append(json.loads(json.dumps(state))), 10)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(stages(interrupt=True))
+    assert [name for name, _ in calls] == ['data', 'baseline', 'a', 'b']
+    assert state['done'] == ['data', 'baseline', 'a'] and saved[-1] == state
+    assert calls[2][1] == pytest.approx(0.25 * 6, abs=0.01)
+    assert calls[3][1] == pytest.approx(6 - state['minutes']['a'], abs=0.01)
+    assert calls[0][1] == calls[1][1] == math.inf, 'no deadline outside training'
+
+    state['minutes']['b'] += 2.0  # as if b had run 2 minutes before the interrupt
+    calls.clear()
+    resumed = adapt.StageRunner(state, lambda: saved.append(json.loads(json.dumps(state))), 10)
+    resumed.run(stages(interrupt=False))
+    assert [name for name, _ in calls] == ['data', 'b', 'report']
+    assert calls[1][1] == pytest.approx(6 - state['minutes']['a'] - 2.0, abs=0.01)
+    assert state['done'] == ['data', 'baseline', 'a', 'b', 'report'] and saved[-1] == state
+    assert list(resumed.minutes()) == ['data', 'baseline', 'a', 'b', 'report']
+    assert 'skd_train adapt: b took 0.00 min of 4.00 allowed' in capsys.readouterr().out
+
+
+def test_the_whole_run_keeps_to_max_minutes(walk, tmp_path, capsys):
+    """--max-minutes bounds the whole run (data, baseline, training, report) to +5 % and 10 s.
+
+    No step caps: the budget ends every training stage. The 10 s: past its deadline a stage
+    finishes the training step and the checkpoint it is in (a few seconds on 2 busy cores), and
+    the report's estimate (the baseline's minutes) may err by a little.
+    """
+    budget = 2.0
+    args = [walk, '--out', str(tmp_path / 'out'), '--max-minutes', str(budget), *TINY[2:]]
+    for cap in ('--featnet-steps', '--skd-steps', '--fast-steps'):
+        at = args.index(cap)
+        del args[at : at + 2]
+    start = time.monotonic()
+    train_main(['adapt', *args])
+    elapsed = (time.monotonic() - start) / 60
+    assert elapsed <= 1.05 * budget + 10 / 60, capsys.readouterr().out
+    minutes = json.loads((tmp_path / 'out' / 'results.json').read_text())['minutes']
+    stages = ['data', 'baseline', *adapt.BUDGET, 'report']
+    assert list(minutes) == [*stages, 'total']
+    assert minutes['total'] == pytest.approx(elapsed, abs=0.05), 'every minute is booked'
+    assert all(minutes[name] > 0 for name in stages)
+    log = capsys.readouterr().out
+    assert f'min of a {budget:g} min budget (data ' in log
+    report = (tmp_path / 'out' / 'report.md').read_text()
+    assert f'of a {budget:g} min budget for the whole run (data ' in report

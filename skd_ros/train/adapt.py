@@ -1,46 +1,53 @@
 """``skd_train adapt``: tune SKD to the user's sensor from one unlabelled recording.
 
-``run_adapt(config)`` calls its steps in order:
+``run_adapt(config)`` writes everything into ``<out>.partial/`` beside ``<out>``, which is
+replaced only when the run completes (an existing ``<out>`` needs ``force``; an interrupted run
+is continued with ``resume``), so a partial result never looks complete. ``StageRunner`` runs
+the stages in order, each once (a resumed run skips the finished ones):
 
-1. folders: everything is written into ``<out>.partial/`` beside ``<out>``, which is replaced
-   only when the run completes (an existing ``<out>`` needs ``force``; an interrupted run is
-   continued with ``resume``), so a partial result never looks complete;
-2. data (``skd_ros.train.adapt_data``): scans, their poses (KISS-ICP, or the ``poses`` file to
-   see what the odometry costs) checked per scan, the held-out tail (last 20 % by time),
-   training and held-out pairs, each pair's transform refined by ICP between its scans
-   (``refine_pairs``; off for exact poses); the trajectory is written;
-3. training within ``max_minutes``, split by ``BUDGET`` between the stages, each resumable
-   from its own checkpoint and each starting from the shipped model, which it keeps unless the
+1. ``data`` (``skd_ros.train.adapt_data``): scans, their poses (KISS-ICP, or the ``poses`` file
+   to see what the odometry costs) checked per scan, the held-out tail (last 20 % by time), the
+   validation block before it, training, validation and held-out pairs, each pair's transform
+   refined by ICP between its scans (``refine_pairs``; off for exact poses); the trajectory is
+   written. Run again on resume, from its files, for the data in memory;
+2. ``baseline``: the shipped weights on the held-out pairs, the report's first half;
+3. ``featnet``, ``skd_cache``, ``skd``, ``fast``: the training stages, each resumable from its
+   own checkpoint and each starting from the shipped model, which it keeps unless the
    recording's validation pairs say the tuned one is better: 3DFeat-Net fine-tuned on the
    pairs (``featnet_loop``; kept by ``_choose_featnet``), the SKD cache for the 3DFeat-Net
    kept (``skd_data``'s format), SKD fine-tuned for it (``skd_loop``; a target match within
-   1 m and range x tan ``skd_angular_deg`` of its place) and the default
-   detector's student distilled from that SKD (``fast_loop``); none may forget: each keeps a
-   tuned model only while its matching score on the forgetting guard's simulated pairs
-   (``write_guard_cache``) stays within ``forget_tolerance`` of the shipped weights' and its
-   gain on validation exceeds its loss there (``keep_best.keeps``);
-4. report (``skd_ros.train.adapt_report``): shipped vs adapted weights on the held-out pairs,
+   1 m and range x tan ``skd_angular_deg`` of its place) and the default detector's student
+   distilled from that SKD (``fast_loop``); none may forget: each keeps a tuned model only
+   while its matching score on the forgetting guard's simulated pairs (``write_guard_cache``)
+   stays within ``forget_tolerance`` of the shipped weights' and its gain on validation
+   exceeds its loss there (``keep_best.keeps``);
+4. ``report`` (``skd_ros.train.adapt_report``): the adapted weights on the held-out pairs,
    ``results.json``, ``report.md``, ``MODEL_CARD.md``; then ``<out>.partial`` becomes ``<out>``.
 
-Odometry, pair refinement and the report are not part of the training budget (their minutes
-are reported). The SKD cache, SKD and student stages run on the CPU; ``device`` moves the
+``max_minutes`` bounds the whole run: the training stages share (``BUDGET``) what is left of it
+after the data and baseline stages and the report's estimate (the baseline's minutes: the same
+evaluation, of the adapted weights). The log, ``results.json`` and ``report.md`` give the
+minutes per stage. The SKD cache, SKD and student stages run on the CPU; ``device`` moves the
 3DFeat-Net fine-tuning and the evaluations.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from skd_ros.evaluation import EvaluationConfig, evaluate_pairs
+from skd_ros.evaluation import EvalPair, EvaluationConfig, evaluate_pairs
+from skd_ros.jsonl import open_appending
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet, file_sha256
 from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
@@ -70,7 +77,8 @@ from skd_ros.train.adapt_data import (
     write_skd_cache,
 )
 from skd_ros.train.adapt_report import (
-    evaluate_weights,
+    evaluate_adapted,
+    evaluate_shipped,
     model_card,
     report_markdown,
     write_trajectory,
@@ -88,75 +96,96 @@ from skd_ros.train.keep_best import keeps
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_pairs
 from skd_ros.train.skd_loop import SkdTrainConfig, skd_matching_score, train_skd
 
-# SKD learns new places from more pairs and steps; the 3DFeat-Net fine-tune rarely beats the
-# shipped one; the SKD cache costs one 3DFeat-Net pass per scan (~2 min for 300 VLP-16 scans)
+# The training stages' shares of the training minutes: SKD learns new places from more pairs and
+# steps; the 3DFeat-Net fine-tune rarely beats the shipped one; the SKD cache costs one
+# 3DFeat-Net pass per scan
 BUDGET = {'featnet': 0.1, 'skd_cache': 0.2, 'skd': 0.55, 'fast': 0.15}
 MIN_SKD_PAIRS = 5  # four training pairs and one validation pair
 FEATNET_VAL_PAIRS = 10  # of the validation pairs, those that choose the 3DFeat-Net
 MIN_FREE_BYTES = 500 * 2**20
 STATE_FILE = 'state.json'
+BASELINE_FILE = 'baseline.jsonl'  # the shipped weights' per-pair rows on the held-out pairs
 OUTPUTS = ('featnet.pt', 'skd.pt', 'skd_fast.pt', 'MODEL_CARD.md', 'report.md', 'results.json',
            'trajectory.tum', 'trajectory.png')  # fmt: skip
 
-__all__ = ['AdaptConfig', 'AdaptError', 'run_adapt']
+__all__ = ['AdaptConfig', 'AdaptError', 'Stage', 'StageRunner', 'run_adapt']
+
+
+def _option(default: Any, text: str, **cli: Any) -> Any:
+    """Return a dataclass field whose metadata holds its ``skd_train adapt`` help (and flag)."""
+    return field(default=default, metadata={'help': text, **cli})
 
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    """One ``skd_train adapt`` run; ``validate()`` is where every field is checked."""
+    """One ``skd_train adapt`` run (each field's help: ``metadata``); ``validate()`` checks it."""
 
-    input: str
-    topic: str | None = None
-    out: str = ''  # '' -> runs/adapt/<input name>
-    max_minutes: float = 30.0
-    device: str = 'cpu'
-    resume: bool = False
-    force: bool = False
-    seed: int = 0
-    threads: int = 2
+    input: str = field(metadata={
+        'help': 'rosbag2 folder, .mcap, .db3, ROS 1 .bag or KITTI-style folder',
+        'positional': True})  # fmt: skip
+    topic: str | None = _option(None, 'PointCloud2 topic (default: the only one)')
+    out: str = _option('', 'output folder (default runs/adapt/<input>)')
+    max_minutes: float = _option(30.0, 'wall-time budget of the whole run (odometry, training, '
+                                 'report), minutes')  # fmt: skip
+    device: str = _option('cpu', 'where the 3DFeat-Net fine-tuning and the evaluations run',
+                          choices=('cpu', 'cuda'))  # fmt: skip
+    resume: bool = _option(False, 'continue an interrupted run')
+    force: bool = _option(False, 'replace an existing output folder')
+    seed: int = _option(0, 'seed of the pairs, training and evaluation')
+    threads: int = _option(2, 'torch CPU threads')
     # data
-    max_scans: int = 2000  # longer recordings are read every n-th scan
-    min_scans: int = 30
-    poses: str | None = None  # KITTI-format poses file (sensor frame) used instead of KISS-ICP
-    refine: bool = True  # each pair's transform refined by ICP (adapt_data.refine_pairs)
-    min_fitness: float = 0.5  # pose check (adapt_data.pose_fitness), whatever the poses' source
-    fitness_radius_m: float = 0.5
-    min_kept_fraction: float = 0.5  # below: the odometry failed on most of the recording
-    holdout_fraction: float = 0.2
-    val_fraction: float = 0.15  # of the time just before the tail: validation, never trained on
-    pair_distance_m: tuple[float, float] = (1.0, 10.0)
-    min_overlap: float = 0.3
-    max_train_pairs: int = 2000
-    max_eval_pairs: int = 40
-    max_val_pairs: int = 100
-    rehearsal: float = 0.2  # share of training draws from the shipped weights' simulated streams
-    skd_rehearsal_pairs: int = 40  # the simulated pairs SKD's cache holds for those draws
-    guard_pairs: int = 24  # simulated pairs of the forgetting guard (write_guard_cache)
-    forget_tolerance: float = 0.05  # the most a kept model may lose on them vs the shipped
-    # 3DFeat-Net fine-tuning (the shipped model's loss terms; stage 2 from the start)
-    featnet_lr: float = 1e-4
-    featnet_steps: int = 100_000
-    batch_size: int = 2
-    val_triplets: int = 4
-    checkpoint_minutes: float = 3.0
+    max_scans: int = _option(2000, 'longer recordings are read every n-th scan')
+    min_scans: int = _option(30, 'fewest scans to adapt from (read, and kept by the pose check)')
+    poses: str | None = _option(
+        None, 'use these poses instead of KISS-ICP (KITTI format, sensor frame, one row-major 3x4 '
+        'per scan of INPUT, e.g. the poses.txt of skd_simulate --format kitti), to see what the '
+        'odometry costs; the same pose check drops scans', metavar='FILE')  # fmt: skip
+    refine: bool = _option(True, "each pair's transform refined by ICP between its scans "
+                           "(--no-refine: the poses' as they are, for exact poses)")  # fmt: skip
+    min_fitness: float = _option(0.5, "least fitness of a scan's pose, whatever its source "
+                                 '(adapt_data.pose_fitness)')  # fmt: skip
+    fitness_radius_m: float = _option(0.5, 'radius of the pose fitness, m')
+    min_kept_fraction: float = _option(0.5, 'least share of the scans the pose check keeps '
+                                       '(below: the odometry failed)')  # fmt: skip
+    holdout_fraction: float = _option(0.2, 'share of the time at the end held out for the report')
+    val_fraction: float = _option(0.15, 'share of the time just before the held-out tail that '
+                                  'validates (never trained on)')  # fmt: skip
+    pair_distance_m: tuple[float, float] = _option(
+        (1.0, 10.0), 'distance of the scans of a pair', flag='--pair-distance',
+        metavar=('MIN_M', 'MAX_M'))  # fmt: skip
+    min_overlap: float = _option(0.3, "least share of its 1 m cells a pair's scans share")
+    max_train_pairs: int = _option(2000, 'training pairs, at most')
+    max_eval_pairs: int = _option(40, 'held-out pairs of the report, at most')
+    max_val_pairs: int = _option(100, 'validation pairs, at most')
+    rehearsal: float = _option(0.2, "share of training draws from the shipped weights' simulated "
+                               'streams (forgetting)')  # fmt: skip
+    skd_rehearsal_pairs: int = _option(40, "simulated pairs SKD's cache holds for those draws")
+    guard_pairs: int = _option(24, 'simulated pairs (never trained on) a tuned model must not '
+                               'score worse on')  # fmt: skip
+    forget_tolerance: float = _option(0.05, 'the most a tuned model may lose on the guard pairs '
+                                      'vs the shipped (0.05: 5%)')  # fmt: skip
+    # 3DFeat-Net fine-tuning (stage 2 of featnet_loop from the start)
+    featnet_lr: float = _option(1e-4, "3DFeat-Net fine-tuning's learning rate")
+    featnet_steps: int = _option(100_000, 'step cap of the 3DFeat-Net fine-tuning')
+    batch_size: int = _option(2, '3DFeat-Net triplets per step')
+    val_triplets: int = _option(4, "triplets of the 3DFeat-Net fine-tuning's validation")
+    checkpoint_minutes: float = _option(3.0, 'minutes between 3DFeat-Net checkpoints')
     pair: PairConfig = field(  # 1024-point samples: a 16-beam scan indoors has ~1.6-5k voxels
-        default_factory=lambda: PairConfig(sample_points=1024, sim_fraction=1.0)
-    )
-    # SKD
-    num_candidates: int = 4096
-    # a tenth of SKD's training rates: on the dev walk's tail (per-scan cache, 1500 steps)
-    # 1e-3 / 1e-4, 3e-4 / 3e-5 and these all gained ~7 %, these without the dips to +0-1 %
-    skd_lr: float = 1e-4  # Phi's
-    skd_context_lr: float = 1e-5  # the context network's
-    skd_steps: int = 10_000  # time-bounded
-    skd_val_every: int = 50
-    # a target also within range x tan 3 deg: on the dev walk's 200-pair tail +14 % matching
-    # score for 4 of 200 registrations lost, where the 1 m targets lost 11 for +13 %
-    skd_angular_deg: float = 3.0
-    fast_steps: int = 20_000  # time-bounded: at 3000 the student was still rising
+        default_factory=lambda: PairConfig(sample_points=1024, sim_fraction=1.0),
+        metadata={'help': "3DFeat-Net's training clouds (triplets from the pairs)"})  # fmt: skip
+    # SKD and its student
+    num_candidates: int = _option(4096, 'SKD candidates per scan')
+    skd_lr: float = _option(1e-4, "SKD's Phi learning rate (a tenth of skd_train skd's)")
+    skd_context_lr: float = _option(1e-5, "SKD's context network learning rate (a tenth)")
+    skd_steps: int = _option(10_000, 'step cap of SKD (the budget usually ends it first)')
+    skd_val_every: int = _option(50, 'SKD validation interval, steps')
+    skd_angular_deg: float = _option(3.0, "SKD's targets: a match also within range x tan(this) "
+                                     'of its place (0: 1 m only)')  # fmt: skip
+    fast_steps: int = _option(20_000, 'step cap of the skd_fast student (the budget usually ends '
+                              'it first)')  # fmt: skip
     # report
-    num_keypoints: int = 512
-    command: str = ''
+    num_keypoints: int = _option(512, 'K of the validation and the report')
+    command: str = _option('', 'the command line, for the model card')
 
     def validate(self) -> AdaptConfig:
         """Raise ``AdaptError`` naming the field and the problem."""
@@ -213,6 +242,90 @@ class AdaptConfig:
         return self.out_dir.with_name(self.out_dir.name + '.partial')
 
 
+# -- the stage runner -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a run: ``run(deadline)`` does its work, by ``deadline`` (monotonic s)."""
+
+    name: str
+    run: Callable[[float], None]
+    share: float = 0.0  # of the training minutes; 0: not a training stage (no deadline)
+    estimate: Callable[[], float] | None = None  # its minutes, reserved until it has run
+    every_run: bool = False  # run on resume too: what it makes is needed in memory
+
+
+class StageRunner:
+    """Run stages in order, each once, within ``max_minutes``; keep the books in ``state``.
+
+    ``state['done']`` names the finished stages (a resumed run skips them, ``every_run`` ones
+    excepted); ``state['minutes']`` holds each stage's minutes, added even when it is
+    interrupted (Ctrl-C), so that a resumed run gets what is left; ``save()`` writes the state.
+    The training minutes are what ``max_minutes`` leaves after the other stages' minutes and
+    the ``estimate`` of those still to run; a training stage may run until its ``share``, and
+    those of the training stages before it, of them are spent: what a stage runs over comes
+    out of the next one, and the run ends within ``max_minutes`` where the estimates hold and
+    the fixed work of each stage fits.
+    """
+
+    def __init__(self, state: dict, save: Callable[[], None], max_minutes: float) -> None:
+        self.state = state
+        self.save = save
+        self.max_minutes = max_minutes
+        self.stages: list[Stage] = []
+        self._running: tuple[str, float] | None = None
+
+    def run(self, stages: list[Stage]) -> None:
+        """Run each of ``stages`` not done yet, printing the minutes it took (and was allowed)."""
+        self.stages = stages
+        minutes, done = self.state['minutes'], self.state['done']
+        for stage in stages:
+            if stage.name in done and not stage.every_run:
+                continue
+            start = time.monotonic()
+            deadline = self._deadline(stage, start)
+            self._running = (stage.name, start)
+            try:
+                stage.run(deadline)
+            finally:
+                self._running = None
+                took = (time.monotonic() - start) / 60
+                minutes[stage.name] = minutes.get(stage.name, 0.0) + took
+                self.save()
+            if stage.name not in done:
+                done.append(stage.name)
+                self.save()
+            allowed = '' if deadline == math.inf else f' of {(deadline - start) / 60:.2f} allowed'
+            print(f'skd_train adapt: {stage.name} took {took:.2f} min{allowed}')
+
+    def minutes(self) -> dict[str, float]:
+        """Return each stage's minutes so far, in stage order, the running one's included."""
+        minutes = dict(self.state['minutes'])
+        if self._running is not None:
+            name, start = self._running
+            minutes[name] = minutes.get(name, 0.0) + (time.monotonic() - start) / 60
+        return {stage.name: minutes[stage.name] for stage in self.stages if stage.name in minutes}
+
+    def _deadline(self, stage: Stage, now: float) -> float:
+        """Return when a training stage must end (monotonic s; math.inf for the others)."""
+        if not stage.share:
+            return math.inf
+        minutes = self.state['minutes']
+        training = [s for s in self.stages if s.share]
+        others = [s for s in self.stages if not s.share]
+        spent = sum(minutes.get(s.name, 0.0) for s in others)
+        reserved = sum(s.estimate() for s in others
+                       if s.estimate is not None and s.name not in self.state['done'])  # fmt: skip
+        pool = self.max_minutes - spent - reserved
+        share = sum(s.share for s in training[: training.index(stage) + 1])
+        trained = sum(minutes.get(s.name, 0.0) for s in training)
+        return now + 60 * max(share * pool - trained, 0.01)
+
+
+# -- the run ------------------------------------------------------------------------------------
+
+
 @dataclass
 class _Data:
     recording: Recording
@@ -224,6 +337,18 @@ class _Data:
     eval_pairs: PairTransforms
 
 
+@dataclass
+class _Run:
+    """What the stages of one run share: the config, the folder, the state, the data read."""
+
+    config: AdaptConfig
+    work: Path
+    state: dict
+    pose_file: PoseFile | None
+    runner: StageRunner
+    data: _Data | None = None
+
+
 def run_adapt(config: AdaptConfig) -> Path:
     """Adapt per ``config`` (module docstring); return the output folder."""
     config.validate()
@@ -231,17 +356,35 @@ def run_adapt(config: AdaptConfig) -> Path:
     fresh = not config.work_dir.exists()
     work = _prepare(config)
     state = _load_state(work, config)
-    clock = time.monotonic()
+    runner = StageRunner(state, lambda: _save_state(work, state), config.max_minutes)
+    run = _Run(config, work, state, pose_file, runner)
     try:
-        data = _data(config, work, pose_file)
+        runner.run(_stages(run))
     except AdaptError:
-        if fresh:  # nothing was trained: leave no folder behind
+        if fresh and 'data' not in state['done']:  # nothing was trained: leave no folder behind
             shutil.rmtree(work)
         raise
-    state['minutes']['odometry'] = (time.monotonic() - clock) / 60  # with the pairs' ICP
-    skd_pairs = _train(config, work, data, state)
-    _report(config, work, data, state, skd_pairs)
+    minutes = runner.minutes()
+    split = ', '.join(f'{name} {value:.2f}' for name, value in minutes.items())
+    print(f'skd_train adapt: {sum(minutes.values()):.2f} min of a {config.max_minutes:g} min '
+          f'budget ({split})')  # fmt: skip
     return _finish(config, work)
+
+
+def _stages(run: _Run) -> list[Stage]:
+    """Return the run's stages in order (module docstring)."""
+    return [
+        Stage('data', partial(_read_data, run), every_run=True),
+        Stage('baseline', partial(_baseline, run)),
+        *_training_stages(run),
+        Stage('report', partial(_report, run), estimate=lambda: run.state['minutes']['baseline']),
+    ]
+
+
+def _training_stages(run: _Run) -> list[Stage]:
+    """Return the training stages, each with its ``BUDGET`` share."""
+    stages = {'featnet': _featnet, 'skd_cache': _skd_cache, 'skd': _skd, 'fast': _fast}
+    return [Stage(name, partial(stages[name], run), share) for name, share in BUDGET.items()]
 
 
 # -- folders and state ------------------------------------------------------------------------
@@ -275,8 +418,7 @@ def _prepare(config: AdaptConfig) -> Path:
 def _load_state(work: Path, config: AdaptConfig) -> dict:
     path = work / STATE_FILE
     if not path.is_file():
-        state = {'input': str(Path(config.input).resolve()), 'done': [],
-                 'minutes': {stage: 0.0 for stage in BUDGET}}  # fmt: skip
+        state = {'input': str(Path(config.input).resolve()), 'done': [], 'minutes': {}}
         _save_state(work, state)
         return state
     state = json.loads(path.read_text())
@@ -311,6 +453,11 @@ def _finish(config: AdaptConfig, work: Path) -> Path:
 
 
 # -- data ---------------------------------------------------------------------------------------
+
+
+def _read_data(run: _Run, deadline: float) -> None:
+    """Read the recording, its poses and pairs (from their files on resume): the data stage."""
+    run.data = _data(run.config, run.work, run.pose_file)
 
 
 def _data(config: AdaptConfig, work: Path, pose_file: PoseFile | None) -> _Data:
@@ -371,9 +518,6 @@ def _pair_transforms(
     path = work / 'pairs.npz'
     if path.is_file():
         with np.load(path) as saved:
-            if any(f'{name}_ij' not in saved for name in pairs):
-                raise AdaptError(f'--resume: {work} was started by an older skd_train adapt '
-                                 '(no validation block): start again with --force')  # fmt: skip
             if bool(saved['refined']) != config.refine:
                 was = 'with' if saved['refined'] else 'without'
                 raise AdaptError(
@@ -411,7 +555,7 @@ def _odometry(
     source = KISS_ICP if pose_file is None else pose_file.path
     if path.is_file():
         with np.load(path) as saved:
-            cached = str(saved['source']) if 'source' in saved else KISS_ICP  # older caches
+            cached = str(saved['source'])
             if cached != source:
                 raise AdaptError(
                     f'--resume: {work} was started with {poses_name(cached)}, not '
@@ -429,59 +573,73 @@ def _odometry(
 # -- training -----------------------------------------------------------------------------------
 
 
-def _train(config: AdaptConfig, work: Path, data: _Data, state: dict) -> int:
-    """Run the four stages (``featnet.pt``: the 3DFeat-Net kept); return the SKD pairs cached."""
-    with _stage('featnet', config, work, state) as deadline:
-        if deadline is not None:
-            _fine_tune(config, work, data, _minutes_until(deadline))
-            state['featnet_choice'] = _choose_featnet(config, work, data)
-    skd_data = SkdDataConfig(
-        featnet_weights=str(work / 'featnet.pt'), cache=str(work / 'skd_cache'),
+def _featnet(run: _Run, deadline: float) -> None:
+    """Fine-tune 3DFeat-Net by ``deadline``; ``featnet.pt``: the one ``_choose_featnet`` kept."""
+    _fine_tune(run.config, run.work, run.data, _minutes_until(deadline))
+    run.state['featnet_choice'] = _choose_featnet(run.config, run.work, run.data)
+
+
+def _skd_cache(run: _Run, deadline: float) -> None:
+    """Cache the pairs for SKD, described by the 3DFeat-Net kept, until ``deadline``."""
+    config, data = run.config, run.data
+    rehearsal = config.skd_rehearsal_pairs if config.rehearsal > 0 else 0
+    run.state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs, data.val_pairs,
+                                             _skd_data(run), deadline, MIN_SKD_PAIRS,
+                                             rehearsal)  # fmt: skip
+
+
+def _skd(run: _Run, deadline: float) -> None:
+    """Fine-tune SKD from the shipped weights on the cache until ``deadline``."""
+    config, work = run.config, run.work
+    guard = _guard_folder(config, work, work / 'featnet.pt')
+    train_skd(SkdTrainConfig(
+        init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(work / 'skd'), data=_skd_data(run),
+        max_steps=config.skd_steps, max_minutes=_minutes_until(deadline),
+        val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
+        threads=config.threads, val_k=config.num_keypoints, guard=str(guard),
+        guard_floor=run.state['featnet_choice']['guard']['skd_floor'],
+        rehearsal=config.rehearsal, lr=config.skd_lr, context_lr=config.skd_context_lr,
+        angular_deg=config.skd_angular_deg,
+    ), resume=True)  # fmt: skip
+
+
+def _fast(run: _Run, deadline: float) -> None:
+    """Distil the ``skd_fast`` student from the SKD kept, from the shipped one, by ``deadline``.
+
+    The teacher's pass over the cache and the guard's scores come out of its loop's minutes.
+    """
+    config, work = run.config, run.work
+    guard = _guard_folder(config, work, work / 'featnet.pt')
+    fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=_skd_data(run),
+                               cache=str(work / 'fast_cache'))  # fmt: skip
+    teach_cached_pairs(cache_dir(fast_data.pairs), work / 'skd' / 'skd.pt',
+                       fast_cache_dir(fast_data))  # fmt: skip
+    run.state['fast_guard'] = _fast_guard(config, work, guard)
+    train_fast(FastTrainConfig(
+        out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
+        max_steps=config.fast_steps, max_minutes=_minutes_until(deadline),
+        val_every=min(100, config.fast_steps), seed=config.seed, threads=config.threads,
+        val_k=config.num_keypoints, guard=str(guard),
+        guard_floor=run.state['fast_guard']['floor'],
+    ), resume=True)  # fmt: skip
+
+
+def _skd_data(run: _Run) -> SkdDataConfig:
+    """Return the SKD cache of the run: the kept 3DFeat-Net's descriptions of the pairs."""
+    config = run.config
+    return SkdDataConfig(
+        featnet_weights=str(run.work / 'featnet.pt'), cache=str(run.work / 'skd_cache'),
         num_pairs=MIN_SKD_PAIRS, num_candidates=config.num_candidates, seed=config.seed,
         threads=config.threads,
     )  # fmt: skip
-    with _stage('skd_cache', config, work, state) as deadline:
-        if deadline is not None:
-            rehearsal = config.skd_rehearsal_pairs if config.rehearsal > 0 else 0
-            state['skd_pairs'] = write_skd_cache(data.recording, data.train_pairs,
-                                                 data.val_pairs, skd_data, deadline,
-                                                 MIN_SKD_PAIRS, rehearsal)  # fmt: skip
-    guard = _guard_folder(config, work, work / 'featnet.pt')
-    with _stage('skd', config, work, state) as deadline:
-        if deadline is not None:
-            train_skd(SkdTrainConfig(
-                init_weights=str(DEFAULT_SKD_WEIGHTS), out=str(work / 'skd'), data=skd_data,
-                max_steps=config.skd_steps, max_minutes=_minutes_until(deadline),
-                val_every=min(config.skd_val_every, config.skd_steps), seed=config.seed,
-                threads=config.threads, val_k=config.num_keypoints, guard=str(guard),
-                guard_floor=state['featnet_choice']['guard']['skd_floor'],
-                rehearsal=config.rehearsal, lr=config.skd_lr, context_lr=config.skd_context_lr,
-                angular_deg=config.skd_angular_deg,
-            ), resume=True)  # fmt: skip
-    fast_data = FastDataConfig(skd_weights=str(work / 'skd' / 'skd.pt'), pairs=skd_data,
-                               cache=str(work / 'fast_cache'))  # fmt: skip
-    with _stage('fast', config, work, state) as deadline:
-        if deadline is not None:
-            teach_cached_pairs(cache_dir(skd_data), work / 'skd' / 'skd.pt',
-                               fast_cache_dir(fast_data))  # fmt: skip
-            state['fast_guard'] = _fast_guard(config, work, guard)
-            train_fast(FastTrainConfig(
-                out=str(work / 'fast'), data=fast_data, init_weights=str(DEFAULT_FAST_WEIGHTS),
-                max_steps=config.fast_steps, max_minutes=_minutes_until(deadline),
-                val_every=min(100, config.fast_steps), seed=config.seed, threads=config.threads,
-                val_k=config.num_keypoints, guard=str(guard),
-                guard_floor=state['fast_guard']['floor'],
-            ), resume=True)  # fmt: skip
-    return int(state['skd_pairs'])
 
 
 def _choose_featnet(config: AdaptConfig, work: Path, data: _Data) -> dict:
     """Copy to ``featnet.pt`` the fine-tuned 3DFeat-Net if it beats the shipped one, else it.
 
     Judged by the matching score of the ``featnet`` detector on the validation pairs (never
-    trained on): a short fine-tune can move the descriptors the wrong way (on a simulated
-    VLP-16 walk, 0.233 -> 0.188 in one 30-minute run, 0.216 -> 0.227 in another); and it
-    must not forget: the shipped SKD on its descriptors of the guard's pairs must score within
+    trained on): a short fine-tune can move the descriptors the wrong way; and it must not
+    forget: the shipped SKD on its descriptors of the guard's pairs must score within
     ``forget_tolerance`` of the shipped SKD on the shipped ones (whose floor SKD's fine-tune
     keeps to, ``guard['skd_floor']``), and gain more on validation than it loses there.
     """
@@ -543,32 +701,6 @@ def _fast_guard(config: AdaptConfig, work: Path, guard: Path) -> dict:
     return {'ms': scores, 'floor': floor}
 
 
-@contextmanager
-def _stage(name: str, config: AdaptConfig, work: Path, state: dict) -> Iterator[float | None]:
-    """Run one stage once: yields its deadline (monotonic s; None when done before); keeps books.
-
-    A stage may run until the budget's shares up to and including its own are spent, so what
-    an earlier stage ran over (its validation, the guard's cache) comes out of the next one,
-    what a stage does before its loop comes out of the loop, and the run keeps to
-    ``max_minutes``. The minutes it ran are added to the state even when it is
-    interrupted (Ctrl-C), so a resumed run gets what is left.
-    """
-    if name in state['done']:
-        yield None
-        return
-    start = time.monotonic()
-    stages = list(BUDGET)
-    share = sum(BUDGET[stage] for stage in stages[: stages.index(name) + 1])
-    spent = sum(state['minutes'][stage] for stage in stages)
-    try:
-        yield start + 60 * max(share * config.max_minutes - spent, 0.01)
-    finally:
-        state['minutes'][name] += (time.monotonic() - start) / 60
-        _save_state(work, state)
-    state['done'].append(name)
-    _save_state(work, state)
-
-
 def _minutes_until(deadline: float) -> float:
     """Minutes from now to ``deadline`` (at least 0.01: a loop gets one step)."""
     return max((deadline - time.monotonic()) / 60, 0.01)
@@ -594,17 +726,37 @@ def _fine_tune(config: AdaptConfig, work: Path, data: _Data, minutes: float) -> 
     train_featnet(cfg, resume=resume, sampler=sampler, val=val)
 
 
-# -- report -------------------------------------------------------------------------------------
+# -- evaluation and report ----------------------------------------------------------------------
 
 
-def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs: int) -> None:
+def _baseline(run: _Run, deadline: float) -> None:
+    """Evaluate the shipped weights on the held-out pairs, each row kept in ``BASELINE_FILE``."""
+    config = run.config
+    torch.set_num_threads(config.threads)
+    path = run.work / BASELINE_FILE
+    with open_appending(path) as log:  # a torn last row is cut off before the rows are read
+        done = _rows(path)
+
+        def keep(row: dict) -> None:
+            log.write(json.dumps(row) + '\n')
+            log.flush()
+
+        evaluate_shipped(_held_out_pairs(run), _pipeline(config), config.num_keypoints,
+                         config.seed, done, keep)  # fmt: skip
+
+
+def _report(run: _Run, deadline: float) -> None:
+    """Evaluate the adapted weights; write ``results.json``, ``report.md``, ``MODEL_CARD.md``."""
+    config, work, data, state = run.config, run.work, run.data, run.state
+    torch.set_num_threads(config.threads)
     shutil.copyfile(work / 'skd' / 'skd.pt', work / 'skd.pt')
     shutil.copyfile(work / 'fast' / 'skd_fast.pt', work / 'skd_fast.pt')
-    pairs = eval_pairs(data.recording, data.eval_pairs, config.seed)
-    pipeline = PipelineConfig(num_candidates=config.num_candidates, device=config.device,
-                              seed=config.seed)  # fmt: skip
-    rows = evaluate_weights(pairs, work, pipeline, config.num_keypoints, config.seed)
-    minutes = {name: round(state['minutes'][name], 2) for name in BUDGET}
+    pairs = _held_out_pairs(run)
+    pipeline = _pipeline(config)
+    shipped = evaluate_shipped(pairs, pipeline, config.num_keypoints, config.seed,
+                               _rows(work / BASELINE_FILE))  # fmt: skip
+    rows = evaluate_adapted(pairs, shipped, work, pipeline, config.num_keypoints, config.seed)
+    minutes = {name: round(value, 2) for name, value in run.runner.minutes().items()}
     minutes['total'] = round(sum(minutes.values()), 2)
     recording, odometry = data.recording, data.odometry
     summary = {
@@ -627,7 +779,7 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs
         },
         'pair_distance_m': list(config.pair_distance_m),
         'train_pairs': len(data.train_pairs),
-        'skd_pairs': skd_pairs,
+        'skd_pairs': int(state['skd_pairs']),
         'rehearsal': config.rehearsal,
         'refined_pairs': config.refine,
         'featnet_steps': _last_step(work / 'featnet' / 'log.jsonl'),
@@ -636,7 +788,6 @@ def _report(config: AdaptConfig, work: Path, data: _Data, state: dict, skd_pairs
         'guard': _guard_summary(config, work, state),
         'featnet_sha256': file_sha256(work / 'featnet.pt'),
         'minutes': minutes,
-        'odometry_minutes': round(state['minutes'].get('odometry', 0.0), 2),
         'max_minutes': config.max_minutes,
         'num_keypoints': config.num_keypoints,
         'num_candidates': config.num_candidates,
@@ -671,3 +822,21 @@ def _guard_summary(config: AdaptConfig, work: Path, state: dict) -> dict:
 def _last_step(log: Path) -> int:
     steps = [json.loads(line).get('step', 0) for line in log.read_text().splitlines() if line]
     return max(steps, default=0)
+
+
+def _held_out_pairs(run: _Run) -> list[EvalPair]:
+    """Return the report's pairs: the held-out tail's, each source yawed at random (seeded)."""
+    return eval_pairs(run.data.recording, run.data.eval_pairs, run.config.seed)
+
+
+def _pipeline(config: AdaptConfig) -> PipelineConfig:
+    """Return the pipeline both halves of the report evaluate with (the weights aside)."""
+    return PipelineConfig(num_candidates=config.num_candidates, device=config.device,
+                          seed=config.seed)  # fmt: skip
+
+
+def _rows(path: Path) -> list[dict]:
+    """Return the per-pair rows of ``path`` (JSON lines; none when it is missing)."""
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line]

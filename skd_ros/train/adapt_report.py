@@ -3,9 +3,11 @@
 - ``write_trajectory``: the poses of the kept scans (KISS-ICP's, or the ``--poses`` file's) in
   TUM format (``stamp tx ty tz qx qy qz qw``, scan -> first scan) and a top-down plot of all
   scans (training part, held-out tail, dropped scans).
-- ``evaluate_weights``: the held-out pairs through ``skd_ros.evaluation.evaluate_pairs`` once
-  with the shipped weights and once with the adapted ones (the default detector ``skd_fast``,
-  ``skd`` and ``featnet``), and ISS keypoints with oriented FPFH + RANSAC as the classical row.
+- ``evaluate_shipped``, then ``evaluate_adapted`` (``evaluate_weights``: both): the held-out
+  pairs through ``skd_ros.evaluation.evaluate_pairs`` once with the shipped weights (before
+  training, so that its minutes estimate the second half's) and once with the adapted ones (the
+  default detector ``skd_fast``, ``skd`` and ``featnet``), and ISS keypoints with oriented
+  FPFH + RANSAC as the classical row.
   The reference transforms are the run's (KISS-ICP odometry refined by ICP per pair, not
   ground truth, unless a poses file was given). Each adapted row names the held-out pairs it
   registers and the shipped weights do not, and the reverse (a success count alone hides
@@ -17,6 +19,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path
 
@@ -75,8 +78,34 @@ def write_trajectory(recording: Recording, odometry: Odometry, held_out: np.ndar
     plt.close(fig)
 
 
-def evaluate_weights(
+def evaluate_shipped(
     pairs: list[EvalPair],
+    pipeline: PipelineConfig,
+    num_keypoints: int,
+    seed: int,
+    done: Iterable[dict] = (),
+    on_row: Callable[[dict], None] | None = None,
+) -> tuple[dict, list[dict]]:
+    """Evaluate the shipped weights: the learned detectors and the classical row on ``pairs``.
+
+    Returns ``evaluate_pairs``' results and the per-pair rows; ``done``: rows of an earlier run
+    (not evaluated again), ``on_row`` gets each new one.
+    """
+    done = list(done)
+    rows = list(done)
+
+    def keep(row: dict) -> None:
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+
+    config = replace(_evaluation(pipeline, num_keypoints, seed), methods=(*LEARNED, CLASSICAL))
+    return evaluate_pairs(pairs, config, done=done, on_row=keep), rows
+
+
+def evaluate_adapted(
+    pairs: list[EvalPair],
+    shipped: tuple[dict, list[dict]],
     adapted: Path,
     pipeline: PipelineConfig,
     num_keypoints: int,
@@ -84,35 +113,47 @@ def evaluate_weights(
 ) -> dict[str, dict]:
     """Rows ``'<detector> (shipped|adapted)'`` and the classical row, each a summary at K.
 
-    ``adapted``: the folder with the adapted ``featnet.pt``, ``skd.pt`` and ``skd_fast.pt``.
+    ``shipped``: ``evaluate_shipped``'s; ``adapted``: the folder with the adapted
+    ``featnet.pt``, ``skd.pt`` and ``skd_fast.pt``.
     """
-    base = EvaluationConfig(
-        num_keypoints=(num_keypoints,), pipeline=pipeline, ransac=RansacConfig(seed=seed)
-    )
-    shipped_rows: list[dict] = []
-    shipped = evaluate_pairs(pairs, replace(base, methods=(*LEARNED, CLASSICAL)),
-                             on_row=shipped_rows.append)  # fmt: skip
+    shipped_results, shipped_rows = shipped
     weights = {f'{name}_weights': str(adapted / f'{name}.pt')
                for name in ('featnet', 'skd', 'skd_fast')}  # fmt: skip
+    base = _evaluation(replace(pipeline, **weights), num_keypoints, seed)
     tuned_rows: list[dict] = []
-    tuned = evaluate_pairs(
-        pairs, replace(base, methods=LEARNED, pipeline=replace(pipeline, **weights)),
-        on_row=tuned_rows.append,
-    )  # fmt: skip
+    tuned = evaluate_pairs(pairs, replace(base, methods=LEARNED), on_row=tuned_rows.append)
     key = str(num_keypoints)
     rows = {}
     for method in LEARNED:
         before, after = (_registered(found, method) for found in (shipped_rows, tuned_rows))
-        rows[f'{method} (shipped)'] = shipped['detectors'][method][key]
+        rows[f'{method} (shipped)'] = shipped_results['detectors'][method][key]
         rows[f'{method} (adapted)'] = {
             **tuned['detectors'][method][key],
             'registration_changes': {'lost': sorted(before - after),
                                      'gained': sorted(after - before)},
-            'matching_change': matching_change(shipped['detectors'][method][key],
+            'matching_change': matching_change(shipped_results['detectors'][method][key],
                                                tuned['detectors'][method][key], seed),
         }  # fmt: skip
-    rows['ISS + oriented FPFH (classical)'] = shipped['detectors'][CLASSICAL][key]
+    rows['ISS + oriented FPFH (classical)'] = shipped_results['detectors'][CLASSICAL][key]
     return rows
+
+
+def evaluate_weights(
+    pairs: list[EvalPair],
+    adapted: Path,
+    pipeline: PipelineConfig,
+    num_keypoints: int,
+    seed: int,
+) -> dict[str, dict]:
+    """Both halves at once: ``evaluate_adapted`` of ``evaluate_shipped`` (the bench scripts)."""
+    shipped = evaluate_shipped(pairs, pipeline, num_keypoints, seed)
+    return evaluate_adapted(pairs, shipped, adapted, pipeline, num_keypoints, seed)
+
+
+def _evaluation(pipeline: PipelineConfig, num_keypoints: int, seed: int) -> EvaluationConfig:
+    return EvaluationConfig(
+        num_keypoints=(num_keypoints,), pipeline=pipeline, ransac=RansacConfig(seed=seed)
+    )
 
 
 def matching_change(before: dict, after: dict, seed: int) -> dict | None:
@@ -175,7 +216,7 @@ def _direction(change: dict | None) -> str:
 
 
 def results_table(rows: dict[str, dict]) -> str:
-    """Render ``evaluate_weights``' rows as the before/after Markdown table."""
+    """Render ``evaluate_adapted``'s rows as the before/after Markdown table."""
     lines = [
         '| method | MS@1m | MS@1m vs shipped (95 % interval) | Rep@0.5m | success | RTE m | '
         'RRE deg | inlier ratio |',
@@ -225,8 +266,9 @@ def report_markdown(summary: dict, rows: dict[str, dict]) -> str:
         '',
         held_out_changes(rows),
         '',
-        f'Training: {summary["minutes"]["total"]:.1f} min of a {summary["max_minutes"]:g} min '
-        f'budget ({_stages(summary["minutes"])}); {summary["train_pairs"]} training pairs, '
+        f'Minutes: {summary["minutes"]["total"]:.1f} of a {summary["max_minutes"]:g} min '
+        f'budget for the whole run ({_stages(summary["minutes"])}); '
+        f'{summary["train_pairs"]} training pairs, '
         f'{summary["skd_pairs"]} pairs cached for SKD and its student; '
         f'{_rehearsal(summary["rehearsal"])}. 3DFeat-Net: '
         f'{_featnet_choice(summary["featnet_choice"])}. {_guard(summary["guard"])}',
