@@ -1,5 +1,6 @@
 """Training: losses, self-supervised triplets, and a 2-step run that checkpoints and resumes."""
 
+import argparse
 import json
 from dataclasses import replace
 
@@ -199,3 +200,42 @@ def test_self_consistency_of_a_scan_with_itself_is_perfect_and_a_yaw_costs(tmp_p
     assert self_consistency(pipeline, points, 0.0, (0.0, 0.0, 0.0)) == (1.0, 1.0)
     rep, ms = self_consistency(pipeline, points, 1.1, (0.0, 0.0, 0.0))
     assert 0.0 < rep < 1.0 and 0.0 <= ms < 1.0  # untrained: neither invariant nor useless
+
+
+def test_each_option_is_a_config_field_read_back_into_the_config():
+    """skd_train's options come from the config dataclasses: none given, the defaults come back.
+
+    Given, each lands in its field, nested ones (``pair.sample_points``) and tuples included; a
+    bool that defaults to True is cleared by ``--no-<name>``.
+    """
+    from skd_ros.tools import train
+    from skd_ros.train.adapt import AdaptConfig
+    from skd_ros.train.context_loop import ContextTrainConfig
+    from skd_ros.train.fast_loop import FastTrainConfig
+    from skd_ros.train.pair_cache import PairCacheConfig
+    from skd_ros.train.skd_loop import SkdTrainConfig
+
+    for config, paths in ((PairCacheConfig(), train.PAIRS),
+                          (FeatNetTrainConfig(), train.FEATNET),
+                          (ContextTrainConfig(), train.CONTEXT), (SkdTrainConfig(), train.SKD),
+                          (FastTrainConfig(), train.FAST)):  # fmt: skip
+        parser = argparse.ArgumentParser()
+        train.add_options(parser, config, paths, train.FAST_HELPS)
+        assert all(action.help for action in parser._actions), type(config).__name__
+        assert train.parsed(config, parser.parse_args([]), paths) == config
+    default = AdaptConfig(input='')
+    parser = argparse.ArgumentParser()
+    train.add_options(parser, default, train.ADAPT)
+    argv = ['walk', '--pair-distance', '0.5', '8', '--no-refine', '--sample-points', '512',
+            '--poses', 'p.txt', '--max-minutes', '2', '--resume']  # fmt: skip
+    got = train.parsed(default, parser.parse_args(argv), train.ADAPT)
+    assert got == replace(default, input='walk', pair_distance_m=(0.5, 8.0), refine=False,
+                          pair=replace(default.pair, sample_points=512), poses='p.txt',
+                          max_minutes=2.0, resume=True)  # fmt: skip
+    fast = FastTrainConfig()
+    parser = argparse.ArgumentParser()
+    train.add_options(parser, fast, train.FAST, train.FAST_HELPS)
+    args = parser.parse_args(['--scales', '1', '2', '--num-pairs', '9'])
+    got = train.parsed(fast, args, train.FAST)
+    assert got.student.scales == (1.0, 2.0) and got.data.pairs.num_pairs == 9
+    assert replace(got, student=fast.student, data=fast.data) == fast

@@ -3,9 +3,11 @@
 Sub-commands: ``pairs`` (simulated pairs rendered once, for featnet), ``featnet`` (3DFeat-Net),
 ``context`` (SKD context pretraining; builds the cached SKD pairs first where missing), ``skd``
 (SKD end to end), ``fast`` (the ``skd_fast`` student distilled from SKD) and ``adapt`` (both
-networks tuned to one unlabelled recording, ``skd_ros.train.adapt``). Each option is a field of
-a config dataclass (its name, type, default and help: ``add_options``); the CLI parses them back
-into the dataclass (``parsed``) and calls the training function.
+networks tuned to one unlabelled recording, ``skd_ros.train.adapt``).
+
+Each option is a field of a config dataclass (its name, type, default and help:
+``add_options``); the CLI parses them back into the dataclass (``parsed``) and calls the
+training function.
 """
 
 from __future__ import annotations
@@ -70,7 +72,8 @@ def add_options(
         kind, nargs = _value_type(hint)
         if nargs is not None:
             kwargs['nargs'] = nargs
-        kwargs.setdefault('metavar', name.upper())
+        if 'choices' not in kwargs:  # argparse's own metavar, but from the flag, not the dest
+            kwargs.setdefault('metavar', flag.lstrip('-').replace('-', '_').upper())
         ap.add_argument(flag, dest=path, type=kind, default=default, **kwargs)
 
 
@@ -244,7 +247,7 @@ def _run_adapt(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``skd_train``."""
-    parser = argparse.ArgumentParser(prog='skd_train', description=__doc__)
+    parser = argparse.ArgumentParser(prog='skd_train', description=__doc__.split('\n\n')[0])
     sub = parser.add_subparsers(dest='command', required=True)
     _add_pairs(sub)
     _add_featnet(sub)

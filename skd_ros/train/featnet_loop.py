@@ -71,7 +71,7 @@ class FeatNetTrainConfig:
     threads: int = field(default=2, metadata={'help': 'torch CPU threads'})
     batch_size: int = field(default=2, metadata={'help': 'triplets per step'})
     lr: float = field(default=1e-3, metadata={'help': "Adam's learning rate"})
-    stage1_steps: int = field(default=150, metadata={'help': 'steps of stage 1 (no yaw)'})
+    stage1_steps: int = field(default=150, metadata={'help': 'steps of stage 1 (descriptor only)'})
     max_steps: int = field(default=100000, metadata={'help': 'step cap'})
     max_minutes: float = field(default=35.0, metadata={'help': 'wall-time cap, minutes'})
     checkpoint_minutes: float = field(
