@@ -189,13 +189,17 @@ adapt() {
   simulate "$rec/legged300_os0_s10" --scans 300 --seed 10 --sensor os0-128 --world indoor \
     --rig legged --format mcap
   # [adapt-2]
-  for run in walk300_s10 legged300_os0_s10 walk300_s9 walk300_s8; do
-    "$BIN/skd_train" adapt "$rec/$run" --out "$o/$run" --max-minutes 30 --threads 1 --force
+  # the whole run's minutes: 30 of training + what the poses took there (docs/benchmarks.md)
+  local spec run minutes
+  for spec in "walk300_s10 36" "legged300_os0_s10 47" "walk300_s9 36" "walk300_s8 36"; do
+    read -r run minutes <<<"$spec"
+    "$BIN/skd_train" adapt "$rec/$run" --out "$o/$run" --max-minutes "$minutes" --threads 1 \
+      --force
   done
   # [adapt-3]
   for n in 10 9; do
     "$BIN/skd_train" adapt "$rec/walk300_s$n" --poses "$rec/walk300_s${n}_k/poses.txt" \
-      --no-refine --out "$o/walk300_s${n}_sim" --max-minutes 30 --threads 1 --force
+      --no-refine --out "$o/walk300_s${n}_sim" --max-minutes 32 --threads 1 --force
   done
   # [adapt-5]
   "$BIN/skd_train" adapt "$SEQ/hdl32_garage" --out "$o/hdl32_garage" --max-minutes 30 \
