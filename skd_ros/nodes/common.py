@@ -12,8 +12,8 @@ about half as fast on a 2-core CPU. A node used without :func:`spin` keeps a wor
 Parameters (:class:`ParameterBinding`): the executor only checks a change, cheaply; the worker
 builds an accepted one before its next scan. Loading files for a configuration (weights, a map)
 and saving a map run on the main thread too, while the executor thread that asked waits: the
-executor is a :class:`MultiThreadedExecutor` whose lifecycle services are reentrant, so the node
-keeps answering ``get_state`` and the parameter services while it loads.
+executor is a :class:`NodeExecutor` (two threads) whose lifecycle services are reentrant, so
+the node keeps answering ``get_state`` and the parameter services while it loads.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Collection, Mapping, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -547,6 +547,36 @@ def monotonic_ms() -> float:
     return time.monotonic() * 1e3
 
 
+class _StartingPool(ThreadPoolExecutor):
+    """A thread pool whose ``submit`` returns once the job has started on one of its threads."""
+
+    def submit(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> Future[T]:
+        """Queue ``fn(*args, **kwargs)`` and wait until a pool thread has begun it."""
+        started = threading.Event()
+
+        def run() -> T:
+            started.set()
+            return fn(*args, **kwargs)
+
+        job = super().submit(run)
+        started.wait()
+        return job
+
+
+class NodeExecutor(MultiThreadedExecutor):
+    """rclpy's MultiThreadedExecutor, handing each callback over only once it has started.
+
+    Jazzy's rclpy yields a callback again while it waits in the pool's queue (fixed upstream
+    in rclpy PR 1547), so its loop spins and contends for the GIL with the worker: at 10 Hz the
+    detector's latency p90 doubled. Waiting for the start closes that window.
+    """
+
+    def __init__(self, num_threads: int) -> None:
+        super().__init__(num_threads=num_threads)
+        self._executor.shutdown()
+        self._executor = _StartingPool(num_threads)
+
+
 def spin(node_class: Callable[[], ScanNode], args: Sequence[str] | None = None) -> None:
     """Run a lifecycle node; configure and activate it at once when its ``autostart`` is true.
 
@@ -565,7 +595,7 @@ def spin(node_class: Callable[[], ScanNode], args: Sequence[str] | None = None) 
     runner = node.loop_runner = LoopRunner()
     if node.get_parameter('autostart').value:
         runner.submit(node.autostart)
-    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+    executor = NodeExecutor(EXECUTOR_THREADS)
     executor.add_node(node)
     stop = threading.Event()
     failure: list[BaseException] = []
