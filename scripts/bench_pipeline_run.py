@@ -28,7 +28,7 @@ import torch
 import skd_ros
 from skd_ros.nn.featnet_infer import infer
 from skd_ros.nn.ops import grid_nms
-from skd_ros.nn.skd_fast import shape_features
+from skd_ros.nn.skd_fast_net import shape_features
 from skd_ros.pipeline import Pipeline, PipelineConfig
 
 SCAN = Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'kitti00' / '000000.bin'

@@ -98,9 +98,14 @@ speed() {
   local o=$ROOT_OUT/speed t d
   mkdir -p "$o"
   # [speed-1]
+  vmstat -t 10 >"$o/vmstat.log" &  # the host's steal time beside the timings
+  local vmstat=$!
   for t in 1 2 4; do
     "$BIN/python" scripts/bench_pipeline_run.py --threads "$t" --runs 40 >"$o/pipeline_t$t.json"
   done
+  OMP_WAIT_POLICY=PASSIVE "$BIN/python" scripts/bench_pipeline_run.py --threads 2 --runs 40 \
+    >"$o/pipeline_t2_passive.json"
+  kill "$vmstat"
   # [speed-2]
   "$BIN/skd_bench" --detectors skd_fast,iss --scaling none --repeats 5 \
     --json "$o/skd_bench.json" | tee "$o/skd_bench.txt"

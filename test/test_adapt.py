@@ -20,8 +20,8 @@ import torch
 from skd_ros.cloud import points_from_xyz
 from skd_ros.datasets import BagWriter, open_dataset
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet
-from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS
+from skd_ros.nn.skd_fast_net import DEFAULT_FAST_WEIGHTS
+from skd_ros.nn.skd_net import DEFAULT_SKD_WEIGHTS, SkdNet
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.registration import pose_errors
 from skd_ros.tools.simulate import main as simulate_main
@@ -37,6 +37,7 @@ from skd_ros.train.skd_data import (
     load_pairs,
 )
 from skd_ros.train.skd_loop import SkdTrainConfig, draw_weights, train_skd
+from skd_ros.train.stages import Stage, StageRunner
 
 TINY = ['--max-minutes', '1', '--pair-distance', '0.3', '10', '--max-eval-pairs', '2',
         '--featnet-steps', '2', '--skd-steps', '5', '--fast-steps', '5',
@@ -271,7 +272,7 @@ def test_given_poses_replace_kiss_icp(walk, tmp_path, monkeypatch):
         state['fast_guard'] = {'ms': {'shipped': 0.3, 'start': 0.3}, 'floor': 0.285}
 
     def stages(stage):
-        return lambda run: [adapt.Stage('train', functools.partial(stage, run), 1.0)]
+        return lambda run: [Stage('train', functools.partial(stage, run), 1.0)]
 
     monkeypatch.setattr(adapt_data, 'kiss_icp_poses', no_kiss_icp)
     monkeypatch.setattr(adapt, '_training_stages', stages(interrupt))
@@ -482,15 +483,15 @@ def test_the_stage_runner_resumes_after_the_finished_stages_within_the_budget(ca
 
     def stages(interrupt: bool) -> list:
         return [
-            adapt.Stage('data', stage('data'), every_run=True),
-            adapt.Stage('baseline', stage('baseline')),
-            adapt.Stage('a', stage('a'), 0.25),
-            adapt.Stage('b', stage('b', interrupt), 0.75),
-            adapt.Stage('report', stage('report'), estimate=lambda: 1.0),
+            Stage('data', stage('data'), every_run=True),
+            Stage('baseline', stage('baseline')),
+            Stage('a', stage('a'), 0.25),
+            Stage('b', stage('b', interrupt), 0.75),
+            Stage('report', stage('report'), estimate=lambda: 1.0),
         ]
 
     state = {'done': [], 'minutes': {'data': 2.0, 'baseline': 1.0}}
-    runner = adapt.StageRunner(state, lambda: saved.append(json.loads(json.dumps(state))), 10)
+    runner = StageRunner(state, lambda: saved.append(json.loads(json.dumps(state))), 10)
     with pytest.raises(KeyboardInterrupt):
         runner.run(stages(interrupt=True))
     assert [name for name, _ in calls] == ['data', 'baseline', 'a', 'b']
@@ -501,7 +502,7 @@ def test_the_stage_runner_resumes_after_the_finished_stages_within_the_budget(ca
 
     state['minutes']['b'] += 2.0  # as if b had run 2 minutes before the interrupt
     calls.clear()
-    resumed = adapt.StageRunner(state, lambda: saved.append(json.loads(json.dumps(state))), 10)
+    resumed = StageRunner(state, lambda: saved.append(json.loads(json.dumps(state))), 10)
     resumed.run(stages(interrupt=False))
     assert [name for name, _ in calls] == ['data', 'b', 'report']
     assert calls[1][1] == pytest.approx(6 - state['minutes']['a'] - 2.0, abs=0.01)

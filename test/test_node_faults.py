@@ -31,7 +31,7 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from test_detector_node import START_TIMEOUT_S, Probe  # noqa: E402
 
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS  # noqa: E402
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS  # noqa: E402
+from skd_ros.nn.skd_net import DEFAULT_SKD_WEIGHTS  # noqa: E402
 
 ARGS = ['-p', 'detector:=featnet', '-p', 'num_keypoints:=64', '-p', 'num_candidates:=512',
         '-p', 'max_points:=4096', '-p', 'qos_reliability:=reliable']  # fmt: skip

@@ -23,7 +23,7 @@ from skd_ros.nn.saliency import (
     median_weighted_score,
     memoised,
 )
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, PCA, SkdConfig, SkdNet, file_sha256
+from skd_ros.nn.skd_net import DEFAULT_SKD_WEIGHTS, PCA, SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig, ContextNet, XConv
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.skd_loop import balanced_bce, cloud_labels, correspondence_labels

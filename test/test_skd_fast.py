@@ -14,14 +14,14 @@ import torch
 from skd_ros.detectors import make_detector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
 from skd_ros.nn.ops import grid_nms
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, file_sha256
-from skd_ros.nn.skd_fast import (
+from skd_ros.nn.skd_fast_net import (
     DEFAULT_FAST_WEIGHTS,
     FastConfig,
     SkdFastNet,
     _symmetric_eigenvalues,
     shape_features,
 )
+from skd_ros.nn.skd_net import DEFAULT_SKD_WEIGHTS, file_sha256
 from skd_ros.pipeline import Pipeline, PipelineConfig
 
 

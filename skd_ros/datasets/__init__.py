@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from .bag_writer import BagWriter
-from .base import DamagedDataWarning, Dataset, DatasetError, Scan
 from .kitti import KittiDataset
 from .pair_files import Pair, read_pairs, write_pairs
 from .point_files import PointFileDataset
+from .reader import DamagedDataWarning, Dataset, DatasetError, Scan
 from .rosbag import RosbagDataset
 
 DATASETS: dict[str, type[Dataset]] = {

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ._geometry import invert_pose
-from .base import DamagedDataWarning, Dataset, DatasetError, Scan
+from .reader import DamagedDataWarning, Dataset, DatasetError, Scan
 
 COLUMNS = {
     'xyzi': ('intensity',),

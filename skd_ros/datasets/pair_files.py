@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .base import DatasetError
+from .reader import DatasetError
 
 
 class Pair(NamedTuple):

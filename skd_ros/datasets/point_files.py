@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import DamagedDataWarning, Dataset, DatasetError, Scan
+from .reader import DamagedDataWarning, Dataset, DatasetError, Scan
 
 SUFFIXES = ('.ply', '.pcd')
 PLY_SIZES = {

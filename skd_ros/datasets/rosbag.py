@@ -33,7 +33,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from ..cloud import CloudFormatError, read_points, xyz
 from ._geometry import matrix_from_pose_msg
-from .base import DamagedDataWarning, Dataset, DatasetError, Scan
+from .reader import DamagedDataWarning, Dataset, DatasetError, Scan
 from .salvage import SalvageReport, salvage_messages
 
 CLOUD_TYPE = 'sensor_msgs/msg/PointCloud2'

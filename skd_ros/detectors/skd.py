@@ -23,7 +23,7 @@ from skd_ros.detectors.base import Detector, Selection, empty_selection, random_
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.ops import radius_nms
 from skd_ros.nn.saliency import LAYERS, cached_saliency, check_layers
-from skd_ros.nn.skd import DEFAULT_SKD_WEIGHTS, SkdNet
+from skd_ros.nn.skd_net import DEFAULT_SKD_WEIGHTS, SkdNet
 
 if TYPE_CHECKING:
     from skd_ros.nn.featnet import FeatNet

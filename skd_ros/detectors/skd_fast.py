@@ -1,4 +1,4 @@
-"""``skd_fast``: SKD's likelihood predicted by a forward-only student (``skd_ros.nn.skd_fast``).
+"""``skd_fast``: SKD's likelihood predicted by a forward-only student (``nn.skd_fast_net``).
 
 It scores every point of the preprocessed cloud (``max_points`` bounds the work; there is no
 random candidate subset, ``num_candidates`` does not apply), from their local shape alone, and
@@ -23,7 +23,7 @@ import torch
 from skd_ros.detectors.base import Detector, Selection, empty_selection
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.ops import grid_nms
-from skd_ros.nn.skd_fast import DEFAULT_FAST_WEIGHTS, SkdFastNet
+from skd_ros.nn.skd_fast_net import DEFAULT_FAST_WEIGHTS, SkdFastNet
 
 if TYPE_CHECKING:
     from skd_ros.nn.featnet import FeatNet

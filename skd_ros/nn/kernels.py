@@ -1,6 +1,6 @@
 """Compiled CPU kernels (numba) for the per-point loops of a scan: a pass or two, no temporaries.
 
-The torch versions of the same operations (``skd_ros.nn.skd_fast``, ``skd_ros.nn.ops``) run on
+The torch versions of the same operations (``skd_ros.nn.skd_fast_net``, ``skd_ros.nn.ops``) run on
 any device and stay the reference; on the CPU these kernels give the same results (to float
 rounding: they accumulate in float64) several times faster, because a scan's work there is
 dominated by memory passes and per-op overhead, not arithmetic. Cells are grouped by hashing
@@ -160,7 +160,7 @@ def _bits(table: np.ndarray) -> int:
 def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarray) -> None:
     """Write ``skd_fast``'s 10 shape features of scale ``edge`` at ``cloud[rows]`` into ``out``.
 
-    The quantities of ``skd_ros.nn.skd_fast._local_shape``: point moments summed per cell
+    The quantities of ``skd_ros.nn.skd_fast_net._local_shape``: point moments summed per cell
     (about the cell centre, in cell units), interpolated trilinearly at each point from the 8
     cells around it, then the count, spread, shape ratios and eigenvalues of that neighbourhood.
     Points that share a base cell (the first of their 8) share its 8 shifted cell moments.

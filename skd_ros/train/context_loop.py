@@ -20,7 +20,7 @@ from torch import nn
 from tqdm import tqdm
 
 from skd_ros.jsonl import open_appending
-from skd_ros.nn.skd import PCA, file_sha256
+from skd_ros.nn.skd_net import PCA, file_sha256
 from skd_ros.nn.xconv import ContextConfig, ContextNet
 from skd_ros.train.checkpoint import restore_training, save_training
 from skd_ros.train.skd_data import SkdDataConfig, cache_dir, load_cache

@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from skd_ros.detectors.base import random_subset
-from skd_ros.nn.skd import SkdNet, file_sha256
+from skd_ros.nn.skd_net import SkdNet, file_sha256
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.skd_data import PairSource, SkdDataConfig
 

@@ -25,8 +25,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from skd_ros.jsonl import open_appending
-from skd_ros.nn.skd import file_sha256
-from skd_ros.nn.skd_fast import FastConfig, SkdFastNet, shape_features
+from skd_ros.nn.skd_fast_net import FastConfig, SkdFastNet, shape_features
+from skd_ros.nn.skd_net import file_sha256
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
 from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores
 from skd_ros.train.skd_data import load_cache, load_pairs

@@ -27,7 +27,7 @@ from skd_ros.datasets._geometry import rotation_zyx
 from skd_ros.detectors.base import random_subset
 from skd_ros.nn.featnet import FeatNet
 from skd_ros.nn.saliency import LAYERS, compute_saliency
-from skd_ros.nn.skd import file_sha256
+from skd_ros.nn.skd_net import file_sha256
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.train.data import SIM_SOURCES, load_real_scans
 

@@ -37,7 +37,7 @@ import torch.nn.functional as F  # noqa: N812
 
 from skd_ros.jsonl import open_appending
 from skd_ros.nn.saliency import LAYERS
-from skd_ros.nn.skd import SkdConfig, SkdNet, file_sha256
+from skd_ros.nn.skd_net import SkdConfig, SkdNet, file_sha256
 from skd_ros.nn.xconv import ContextConfig
 from skd_ros.train.context_loop import random_yaw
 from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores

@@ -28,7 +28,7 @@ from skd_ros.nn import kernels, threads
 from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
 from skd_ros.nn.featnet_infer import ONEDNN_LINEAR
 from skd_ros.nn.ops import use_kernel
-from skd_ros.nn.skd import file_sha256
+from skd_ros.nn.skd_net import file_sha256
 
 DEFAULT_FAST_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'skd_fast.pt'
 SCALE_FEATURES = 10  # per scale: 8 of the neighbourhood's shape, 2 of the point in it
