@@ -6,7 +6,7 @@
 # Each function runs its table's commands as the document prints them (the `# [id]` comments
 # are the table's cmd ids). Run from anywhere; ../shared/data must lie beside the project and
 # the venv must exist (make venv). Rough durations on a 2-core CPU: close 15 min, wide 10 min,
-# speed 2 min, nodes 35 min, odometry 1.5 h, map 1.5 h, adapt 4 h, reliability 1.5 h, sim
+# speed 2 min, nodes 25 min, odometry 1.5 h, map 1.5 h, adapt 4 h, reliability 1.5 h, sim
 # 5 min. Time the speed and node tables on a quiet machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -119,6 +119,8 @@ speed() {
 nodes() {
   local o=$ROOT_OUT/nodes
   mkdir -p "$o"
+  vmstat -t 10 >"$o/vmstat.log" &  # the host's steal time beside the streams
+  local vmstat=$!
   # [nodes-1]
   "$BIN/python" scripts/bench_detector_stream.py --seconds 300 --startup --registration \
     --json "$o/stream_300s.json"
@@ -127,15 +129,11 @@ nodes() {
     --json "$o/stream_60s.json"
   # [nodes-3]
   "$BIN/python" scripts/bench_detector_stream.py --seconds 300 --registration \
-    --json "$o/stream_300s_windows.json"
-  "$BIN/python" scripts/bench_detector_stream.py --seconds 300 --registration \
-    -p qos_reliability:=best_effort --json "$o/stream_best_effort.json"
+    --fastdds-profile none --json "$o/stream_300s_default_dds.json"
   # [nodes-4]
-  FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA "$BIN/python" scripts/bench_detector_stream.py \
-    --seconds 300 --registration --json "$o/stream_large_data.json"
-  # [nodes-5]
-  "$BIN/python" scripts/bench_pipeline_run.py --threads 2 --runs 40 --paced-seconds 300 \
-    >"$o/pipeline_paced.json"
+  "$BIN/python" scripts/bench_detector_stream.py --seconds 300 --registration \
+    --fastdds-profile none -p qos_reliability:=best_effort --json "$o/stream_best_effort.json"
+  kill "$vmstat"
 }
 
 odometry() {
