@@ -518,7 +518,7 @@ def test_the_whole_run_keeps_to_max_minutes(walk, tmp_path, capsys):
     finishes the training step and the checkpoint it is in (a few seconds on 2 busy cores), and
     the report's estimate (the baseline's minutes) may err by a little.
     """
-    budget = 2.0
+    budget = 1.25  # the fixed work (data, the 3DFeat-Net choice, report): ~0.6 min here
     args = [walk, '--out', str(tmp_path / 'out'), '--max-minutes', str(budget), *TINY[2:]]
     for cap in ('--featnet-steps', '--skd-steps', '--fast-steps'):
         at = args.index(cap)
@@ -531,7 +531,7 @@ def test_the_whole_run_keeps_to_max_minutes(walk, tmp_path, capsys):
     stages = ['data', 'baseline', *adapt.BUDGET, 'report']
     assert list(minutes) == [*stages, 'total']
     assert minutes['total'] == pytest.approx(elapsed, abs=0.05), 'every minute is booked'
-    assert all(minutes[name] > 0 for name in stages)
+    assert all(minutes[name] > 0 for name in stages), minutes
     log = capsys.readouterr().out
     assert f'min of a {budget:g} min budget (data ' in log
     report = (tmp_path / 'out' / 'report.md').read_text()

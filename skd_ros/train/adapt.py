@@ -674,8 +674,8 @@ def _report(run: _Run, deadline: float) -> None:
     shipped = evaluate_shipped(pairs, pipeline, config.num_keypoints, config.seed,
                                _rows(work / BASELINE_FILE))  # fmt: skip
     rows = evaluate_adapted(pairs, shipped, work, pipeline, config.num_keypoints, config.seed)
-    minutes = {name: round(value, 2) for name, value in run.runner.minutes().items()}
-    minutes['total'] = round(sum(minutes.values()), 2)
+    minutes = {name: round(value, 3) for name, value in run.runner.minutes().items()}
+    minutes['total'] = round(sum(minutes.values()), 3)
     recording, odometry = data.recording, data.odometry
     summary = {
         'input': config.input,
