@@ -2,28 +2,13 @@
 
 import math
 
-import numpy as np
 import pytest
 import torch
+from test_featnet import _cloud, _trained_like
 
 from skd_ros.nn import featnet_infer
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, EVAL_BLOCK_CENTERS, FeatNet
 from skd_ros.nn.featnet_infer import infer
-
-
-def _cloud(n: int, seed: int = 0, scale: float = 10.0) -> torch.Tensor:
-    rng = np.random.default_rng(seed)
-    return torch.from_numpy(rng.uniform(-scale, scale, (1, n, 3))).float()
-
-
-def _trained_like(model: FeatNet) -> FeatNet:
-    """Run a few training-mode batches so batch-norm statistics are not the identity."""
-    model.train()
-    with torch.no_grad():
-        for seed in range(3):
-            pts = _cloud(400, seed)
-            model(pts, pts[:, :64])
-    return model.eval()
 
 
 def test_infer_matches_forward_in_fp32():
