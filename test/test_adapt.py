@@ -518,8 +518,11 @@ def test_the_whole_run_keeps_to_max_minutes(walk, tmp_path, capsys):
     finishes the training step and the checkpoint it is in (a few seconds on 2 busy cores), and
     the report's estimate (the baseline's minutes) may err by a little.
     """
-    budget = 1.25  # the fixed work (data, the 3DFeat-Net choice, report): ~0.6 min here
-    args = [walk, '--out', str(tmp_path / 'out'), '--max-minutes', str(budget), *TINY[2:]]
+    budget = 0.75  # the fixed work (data, the 3DFeat-Net choice, report): ~0.4 min here
+    poses = tmp_path / 'poses.txt'  # exact poses, not refined: less fixed work, a smaller budget
+    _write_poses(walk, poses)
+    args = [walk, '--out', str(tmp_path / 'out'), '--max-minutes', str(budget),
+            '--poses', str(poses), '--no-refine', *TINY[2:]]  # fmt: skip
     for cap in ('--featnet-steps', '--skd-steps', '--fast-steps'):
         at = args.index(cap)
         del args[at : at + 2]
