@@ -1,6 +1,7 @@
 """Does the input's density move the keypoints? One markdown table per detector, on stdout.
 
     .venv/bin/python scripts/density_table.py [--data ../shared/data/real_scans] [--k 512]
+        [--scan SCAN.bin ...] [--skd-fast-weights FILE]
 
 Each scan of ``real_scans/manifest.tsv`` (one per sensor kind) is given to the pipeline raw,
 voxelised at 0.3 and 0.5 m (grid averages: ``skd_ros.nn.ops.voxel_downsample``), and randomly
@@ -8,7 +9,8 @@ thinned to 30 % of its points. Per variant: the median range of the keypoints be
 scan's, and the repeatability of the raw scan's keypoints in the variant's (``metrics.
 repeatability``, 0.5 m, same frame). The reference is the raw scan against itself moved by
 0.1 m (another voxel grid): a detector "keeps its repeatability" when a variant reaches
->= 80 % of that reference.
+>= 80 % of that reference. ``--scan`` replaces the manifest's scans by KITTI-layout ``.bin``
+files (x, y, z, intensity float32), e.g. validation scans for choosing a student.
 """
 
 from __future__ import annotations
@@ -48,14 +50,21 @@ def one_per_sensor(root: Path) -> dict[str, np.ndarray]:
         if row['sensor'] in seen:
             continue
         seen.add(row['sensor'])
-        raw = np.fromfile(root / f'{row["name"]}.bin', dtype=np.float32).reshape(-1, 4)
-        scans[f'{row["name"]} ({row["sensor"]})'] = raw[:, :3].copy()
+        scans[f'{row["name"]} ({row["sensor"]})'] = read_bin(root / f'{row["name"]}.bin')
     return scans
 
 
-def table(detector: str, scans: dict[str, np.ndarray], k: int) -> list[str]:
+def read_bin(path: Path) -> np.ndarray:
+    """Return the xyz (N, 3) of a KITTI-layout scan file."""
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].copy()
+
+
+def table(
+    detector: str, scans: dict[str, np.ndarray], k: int, skd_fast_weights: str | None = None
+) -> list[str]:
     """Markdown rows of one detector: reference, then each variant, means over the scans."""
-    pipeline = Pipeline(PipelineConfig(detector=detector, num_keypoints=k))
+    config = PipelineConfig(detector=detector, num_keypoints=k, skd_fast_weights=skd_fast_weights)
+    pipeline = Pipeline(config.validate())
     rows: dict[str, list[tuple[float, float, float]]] = {}
     for points in scans.values():
         raw = pipeline.run(points).xyz
@@ -92,11 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--data', type=Path, default=Path('../shared/data/real_scans'))
     ap.add_argument('--k', type=int, default=512)
     ap.add_argument('--detectors', default=','.join(DETECTORS))
+    ap.add_argument('--scan', type=Path, action='append', help='a .bin scan (instead of --data)')
+    ap.add_argument('--skd-fast-weights', help='skd_fast student weights (default: shipped)')
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
-    scans = one_per_sensor(args.data)
+    scans = {str(p): read_bin(p) for p in args.scan} if args.scan else one_per_sensor(args.data)
     for detector in args.detectors.split(','):
-        print('\n'.join(table(detector, scans, args.k)), flush=True)
+        print('\n'.join(table(detector, scans, args.k, args.skd_fast_weights)), flush=True)
     return 0
 
 

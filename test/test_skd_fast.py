@@ -13,7 +13,7 @@ import torch
 
 from skd_ros.detectors import make_detector
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
-from skd_ros.nn.ops import grid_nms
+from skd_ros.nn.ops import grid_nms, voxel_downsample
 from skd_ros.nn.skd_fast_net import (
     DEFAULT_FAST_WEIGHTS,
     FastConfig,
@@ -156,7 +156,11 @@ def test_nms_cell_spreads_the_keypoints_one_per_cell():
 
 
 def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
-    """``skd_train fast`` end to end on a tiny cache: logs, checkpoint, weights, resume."""
+    """``skd_train fast`` end to end on a tiny cache: logs, checkpoint, weights, resume.
+
+    With SKD's labels and two sparser copies of each cloud: 3x the candidates, each with its
+    teacher target and label.
+    """
     from conftest import shared_data
 
     from skd_ros.tools.train import main as train_main
@@ -167,10 +171,11 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     args = ['fast', '--real-root', str(root), '--cache', str(tmp_path / 'cache'),
             '--num-pairs', '10', '--num-candidates', '256', '--batch', '256', '--val-every', '2',
             '--threads', '1', '--out', str(out), '--scales', '1', '2',
-            '--label-weight', '0.5']  # fmt: skip
+            '--label-weight', '0.5', '--sparse-copies', '2']  # fmt: skip
     train_main([*args, '--max-steps', '4'])
     rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
     assert rows[0]['train_pairs'] == 8 and rows[0]['val_pairs'] == 2
+    assert rows[0]['train_candidates'] == 3 * 8 * 2 * 256
     assert 0.0 <= rows[0]['teacher_val_ms'] <= 1.0
     assert [r['step'] for r in rows[1:]] == [1, 2, 3, 4]
     assert all(0.0 <= r['val_ms'] <= 1.0 for r in rows[1:] if 'val_ms' in r)
@@ -188,3 +193,23 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     train_main([str(straight) if a == str(out) else a for a in args] + ['--max-steps', '6'])
     resumed, whole = (load_checkpoint(d / 'checkpoint.pt')['net'] for d in (out, straight))
     assert all(torch.equal(resumed[k], whole[k]) for k in whole)
+
+
+def test_sparser_copy_keeps_the_candidates_or_scores_them_at_their_cell_average():
+    """Thinned: the candidates are kept, in place; voxelised: each maps to its own cell's mean."""
+    from skd_ros.train.fast_loop import sparser_copy
+
+    points = _scene(n=6000).numpy()
+    candidates = np.random.default_rng(1).choice(len(points), 300, replace=False)
+    rng = np.random.default_rng(0)
+    thinned, rows = sparser_copy(points, candidates, rng, share=0.3)
+    assert 0.25 * len(points) < len(thinned) < 0.4 * len(points)
+    np.testing.assert_array_equal(thinned[rows], points[candidates])
+    edge = 0.4
+    coarse, rows = sparser_copy(points, candidates, rng, voxel=edge)
+    means, _ = voxel_downsample(points, edge)
+    np.testing.assert_array_equal(coarse, means)
+    cells = np.floor(points / edge)
+    members = (cells[None] == np.floor(points[candidates] / edge)[:, None]).all(axis=2)
+    expected = (members[..., None] * points[None]).sum(1) / members.sum(1, keepdims=True)
+    np.testing.assert_allclose(coarse[rows], expected, atol=1e-5)

@@ -4,7 +4,10 @@ Loss: binary cross-entropy of the student's logit against the teacher's likeliho
 targets) over random batches of the cached candidates of the training pairs, plus
 ``label_weight`` times SKD's own loss on its targets (``skd_loop``: balanced cross-entropy
 towards each cloud's rate of descriptor nearest neighbours within 1 m over its pairs), which
-the student may learn beyond the teacher. ``init_weights`` starts from a trained student (its
+the student may learn beyond the teacher. With ``sparse_copies``, each training cloud is also
+given thinned or voxelised (``sparse_copies``) with the same targets at its candidates, so
+that the student's keypoints stay where they are when the input is sparser (a coarser driver
+grid, a scan taken from farther away). ``init_weights`` starts from a trained student (its
 feature standardisation kept), as ``skd_train adapt`` does from the shipped one; it is then
 validated before the first step, so a fine-tune that never beats it keeps it. The model kept is
 the one with the best validation matching score of its own top-K on the held-out cached pairs,
@@ -21,10 +24,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 
 from skd_ros.jsonl import open_appending
+from skd_ros.nn.ops import voxel_downsample
 from skd_ros.nn.skd_fast_net import FastConfig, SkdFastNet, shape_features
 from skd_ros.nn.skd_net import file_sha256
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
@@ -51,6 +56,9 @@ class FastTrainConfig:
     lr: float = field(default=1e-3, metadata={'help': "Adam's learning rate"})
     batch: int = field(default=8192, metadata={'help': 'candidates per step'})
     label_weight: float = field(default=0.0, metadata={'help': "weight of SKD's own labels"})
+    sparse_copies: int = field(
+        default=0, metadata={'help': 'thinned or voxelised copies of each training cloud'}
+    )
     max_steps: int = field(default=3000, metadata={'help': 'step cap'})
     max_minutes: float = field(default=15.0, metadata={'help': 'wall-time cap, minutes'})
     val_every: int = field(default=100, metadata={'help': 'validation interval, steps'})
@@ -63,6 +71,8 @@ class FastTrainConfig:
     def __post_init__(self) -> None:
         if self.label_weight < 0:
             raise ValueError(f'FastTrainConfig.label_weight must be >= 0: {self.label_weight}')
+        if self.sparse_copies < 0:
+            raise ValueError(f'FastTrainConfig.sparse_copies must be >= 0: {self.sparse_copies}')
         if self.lr <= 0 or min(self.batch, self.max_steps, self.val_every, self.val_k) < 1:
             raise ValueError(f'FastTrainConfig: lr, batch, steps and val_k must be > 0: {self}')
 
@@ -79,6 +89,58 @@ def add_features(net: SkdFastNet, pairs: list[dict]) -> None:
     clouds = {id(pair[side]): pair[side] for pair in pairs for side in ('target', 'source')}
     for cloud in clouds.values():
         cloud['features'] = shape_features(cloud['cloud'], net.config.scales, cloud['candidates'])
+
+
+THIN_SHARE = (0.3, 0.7)  # the share of its points a thinned copy keeps
+COARSE_VOXEL = (0.3, 0.5)  # m, the grid edge of a voxelised copy
+
+
+def sparser_copy(
+    points: np.ndarray,
+    candidates: np.ndarray,
+    rng: np.random.Generator,
+    voxel: float = 0.0,
+    share: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return a sparser copy of ``points`` (N,3) and the row in it of each candidate.
+
+    ``voxel`` > 0: grid averages on that edge, a candidate at the average of its cell (where
+    the pipeline would find a keypoint in such a cloud). Else each other point is kept with
+    probability ``share``, the candidates always.
+    """
+    if voxel > 0:
+        sparse, nearest = voxel_downsample(points, voxel)
+        cells = np.floor(points / voxel).astype(np.int64)
+        cells -= cells.min(axis=0)
+        span = cells.max(axis=0) + 1
+        key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+        return sparse, np.searchsorted(key[nearest], key[candidates])  # voxels in cell order
+    keep = rng.random(len(points)) < share
+    keep[candidates] = True
+    return points[keep], np.cumsum(keep)[candidates] - 1
+
+
+def sparse_copies(net: SkdFastNet, pairs: list[dict], copies: int, seed: int) -> torch.Tensor:
+    """Rows (copies * M, F): ``copies`` sparser copies of each cloud, in ``_stack``'s order.
+
+    The copies alternate thinned and voxelised; their targets are the teacher's logits at the
+    same candidates, ``_stack``'s rows repeated. A cloud shared by pairs gets the same copies.
+    """
+    rng = np.random.default_rng([seed, 0x5A4])
+    clouds = {id(pair[side]): pair[side] for pair in pairs for side in ('target', 'source')}
+    features = {}
+    for key, cloud in clouds.items():
+        points, candidates = cloud['cloud'].numpy(), cloud['candidates'].numpy()
+        features[key] = []
+        for c in range(copies):
+            if c % 2:
+                copy = sparser_copy(points, candidates, rng, voxel=rng.uniform(*COARSE_VOXEL))
+            else:
+                copy = sparser_copy(points, candidates, rng, share=rng.uniform(*THIN_SHARE))
+            sparse, rows = (torch.from_numpy(a) for a in copy)
+            features[key].append(shape_features(sparse, net.config.scales, rows))
+    sides = [id(pair[side]) for pair in pairs for side in ('target', 'source')]
+    return torch.cat([features[key][c] for c in range(copies) for key in sides])
 
 
 def fast_matching_score(net: SkdFastNet, pairs: list[dict], k: int) -> float:
@@ -104,6 +166,11 @@ def train_fast(cfg: FastTrainConfig, resume: bool = False) -> Path:
     if cfg.label_weight > 0:  # SKD's targets: each cloud's rate over its pairs, as stacked
         rates = cloud_labels(train, [correspondence_labels(p) for p in train])
         labels = torch.cat([torch.cat(pair_rates) for pair_rates in rates])
+        labels = labels.repeat(cfg.sparse_copies + 1)
+    if cfg.sparse_copies:
+        copies = sparse_copies(net, train, cfg.sparse_copies, cfg.seed)
+        features = torch.cat([features, copies])
+        target = target.repeat(cfg.sparse_copies + 1)
     if cfg.init_weights is None:
         net.fit_standardisation(features)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
