@@ -239,3 +239,6 @@ def test_each_option_is_a_config_field_read_back_into_the_config():
     got = train.parsed(fast, args, train.FAST)
     assert got.student.scales == (1.0, 2.0) and got.data.pairs.num_pairs == 9
     assert replace(got, student=fast.student, data=fast.data) == fast
+    seeded = train.fast_config(parser.parse_args(['--seed', '3', '--threads', '1']))
+    assert seeded.seed == 3 and seeded.data.pairs.threads == 1
+    assert seeded.data.pairs.seed == fast.data.pairs.seed, 'every seed distils on the same pairs'

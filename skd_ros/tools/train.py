@@ -202,10 +202,19 @@ def _add_fast(sub: argparse._SubParsersAction) -> None:
     ap.set_defaults(run=_run_fast)
 
 
-def _run_fast(args: argparse.Namespace) -> None:
+def fast_config(args: argparse.Namespace) -> FastTrainConfig:
+    """Return the run's config: ``--seed`` draws the student's weights and batches only.
+
+    The cache is SKD's pairs at their own seed (its folder is named by the teacher), so runs
+    of other seeds share it and see the same pairs.
+    """
     cfg = parsed(FastTrainConfig(), args, FAST)
-    pairs = _with_run_seed(cfg.data.pairs, cfg.seed, cfg.threads)
-    cfg = replace(cfg, data=replace(cfg.data, pairs=pairs))
+    pairs = replace(cfg.data.pairs, threads=cfg.threads)
+    return replace(cfg, data=replace(cfg.data, pairs=pairs))
+
+
+def _run_fast(args: argparse.Namespace) -> None:
+    cfg = fast_config(args)
     build_fast_cache(cfg.data)
     print(f'run folder: {train_fast(cfg, resume=args.resume)}')
 
