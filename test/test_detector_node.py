@@ -10,6 +10,7 @@ import array
 import shutil
 import signal
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ import pytest
 pytest.importorskip('rclpy')
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.duration import Duration  # noqa: E402
 from ros_helpers import (  # noqa: E402
     FileLease,
     LifecycleClient,
@@ -99,17 +101,41 @@ class Probe:
         """
         return self.tester.publish_until(lambda: self.publish(msg), self.output, timeout)
 
-    def counter(self, name: str) -> int:
-        """Return the latest value of a diagnostics counter (-1: no diagnostics yet)."""
+    def latest(self) -> tuple[int, dict[str, str]] | None:
+        """Return the node's newest diagnostics report: (its stamp in ns, its values), or None."""
         for array_msg in reversed(self.diagnostics):
             for status in array_msg.status:
                 if status.name == f'{self.node_name}: keypoints':
-                    return int({v.key: v.value for v in status.values}[name])
-        return -1
+                    stamp = array_msg.header.stamp
+                    values = {v.key: v.value for v in status.values}
+                    return stamp.sec * 10**9 + stamp.nanosec, values
+        return None
+
+    def counter(self, name: str) -> int:
+        """Return the latest value of a diagnostics counter (-1: no diagnostics yet)."""
+        latest = self.latest()
+        return -1 if latest is None else int(latest[1][name])
 
     def wait_counter(self, name: str, at_least: int, timeout: float = SCAN_TIMEOUT_S) -> int:
         self.tester.spin_until(lambda: self.counter(name) >= at_least, timeout)
         return self.counter(name)
+
+    def wait_report_after(self, time_ns: int, timeout: float = SCAN_TIMEOUT_S) -> bool:
+        """Spin until a report made after ``time_ns`` came in (reports come at 1 Hz).
+
+        Its counters hold every scan handled before then (the node stamps a report with the
+        system clock, which the tests share: ``time.time_ns()``).
+        """
+
+        def made_after() -> bool:
+            latest = self.latest()
+            return latest is not None and latest[0] > time_ns
+
+        return bool(self.tester.spin_until(made_after, timeout))
+
+    def answered(self, stamp: tuple[int, int]) -> bool:
+        """Whether any keypoints or descriptors message with ``stamp`` came in."""
+        return any(stamp_of(m) == stamp for m in (*self.keypoints, *self.descriptors))
 
 
 def cloud(points: np.ndarray, frame: str = 'lidar') -> PointCloud2:
@@ -117,16 +143,53 @@ def cloud(points: np.ndarray, frame: str = 'lidar') -> PointCloud2:
 
 
 @pytest.fixture(scope='module')
-def detector(tester, weights):
-    """Run an autostarted detector on /det/points (reliable input, for the big cloud)."""
-    args = [*COMMON_ARGS, '-p', f'featnet_weights:={weights}', '-p', 'qos_reliability:=reliable']
-    with node_process('skd_detector', [*args, '-r', 'points:=/det/points'], 'detector') as process:
-        probe = Probe(tester, '/det/points')
-        state = LifecycleClient(tester, 'skd_detector').state
-        assert tester.spin_until(lambda: state() == 'active', START_TIMEOUT_S), read_log(
-            'detector'
-        )
-        yield probe, process
+def held_weights(weights, tmp_path_factory) -> Path:
+    """Copy the weights for skd_detector_slow: its test leases the copy to hold the load."""
+    held = tmp_path_factory.mktemp('held') / 'featnet_held.pt'
+    shutil.copyfile(weights, held)
+    return held
+
+
+def _own_names(node: str, topics: str) -> list[str]:
+    """Remappings that give a node its own name and topics under ``/<topics>/``."""
+    return ['-r', f'__node:={node}', '-r', f'points:=/{topics}/points',
+            '-r', f'skd/keypoints:=/{topics}/keypoints',
+            '-r', f'skd/descriptors:=/{topics}/descriptors']  # fmt: skip
+
+
+@pytest.fixture(scope='module')
+def processes(tester, weights, held_weights):
+    """Start the module's three detector processes at once: their start-ups (imports) overlap.
+
+    Log name -> process: 'detector' (autostarted), 'detector_slow' and 'detector_lc' (both
+    autostart:=false, for the tests of their names). Reliable input: best effort loses MB
+    clouds that UDP fragments.
+    """
+    reliable = ['-p', 'qos_reliability:=reliable']
+    launches = {
+        'detector': [*COMMON_ARGS, *reliable, '-p', f'featnet_weights:={weights}',
+                     '-r', 'points:=/det/points'],
+        'detector_slow': [*COMMON_ARGS, *reliable, '-p', 'autostart:=false',
+                          '-p', f'featnet_weights:={held_weights}',
+                          *_own_names('skd_detector_slow', 'slow')],
+        'detector_lc': [*COMMON_ARGS, *reliable, '-p', 'autostart:=false',
+                        '-p', 'featnet_weights:=/nonexistent/featnet.pt',
+                        *_own_names('skd_detector_lc', 'lc')],
+    }  # fmt: skip
+    with ExitStack() as stack:
+        yield {
+            name: stack.enter_context(node_process('skd_detector', args, name))
+            for name, args in launches.items()
+        }
+
+
+@pytest.fixture(scope='module')
+def detector(tester, processes):
+    """Wait for the autostarted detector on /det/points (for the big cloud); its probe, process."""
+    probe = Probe(tester, '/det/points')
+    state = LifecycleClient(tester, 'skd_detector').state
+    assert tester.spin_until(lambda: state() == 'active', START_TIMEOUT_S), read_log('detector')
+    return probe, processes['detector']
 
 
 def test_keypoints_and_descriptors_of_a_simulated_scan(detector, scans):
@@ -259,19 +322,20 @@ def test_backpressure_newest_wins_and_memory_is_bounded(detector, scans, weights
     lifecycle = LifecycleClient(probe.tester, 'skd_detector')
     parameters = ParameterClient(probe.tester, 'skd_detector')
     assert probe.request(cloud(scans[0][0])), read_log('detector')  # warm: the model has run
+    warm = time.time_ns()
     assert parameters.get('featnet_weights') == [str(weights)]
     # The executor never waits for a weights file: a set is answered while the file is held.
     with FileLease(held):
         (result,) = parameters.set(timeout=ANSWER_S, featnet_weights=str(held))
     assert result.successful, result.reason
     try:
-        _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, parameters)
+        _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, parameters, warm)
     finally:
         parameters.set(featnet_weights=str(weights))
 
 
-def _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, parameters) -> None:
-    probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up: a fresh baseline
+def _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, parameters, warm) -> None:
+    assert probe.wait_report_after(warm)  # a baseline that holds every scan before the burst
     received = probe.wait_counter('received', 1)
     dropped = probe.wait_counter('dropped', 0)
     rss_before = _rss_mb(process.pid)
@@ -285,11 +349,15 @@ def _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, paramet
         for i in range(burst):
             stamps.append(probe.publish(cloud(scans[i % 2][0])))
             probe.tester.spin_until(lambda: False, 0.05)
-        _wait_until_steady(probe, 'received')  # every scan that arrives arrives before the let-go
+        # Every scan that arrives arrives before the let-go: the node's reader has acknowledged
+        # all the burst the publisher still holds, and its executor has had a second (and a
+        # report) to take them from the reader.
+        assert probe.publisher.wait_for_all_acked(Duration(seconds=SCAN_TIMEOUT_S))
+        assert probe.wait_report_after(time.time_ns() + 10**9)
         assert probe.output(first) is None, 'the worker was to be busy'
     last = probe.wait_output(stamps[-1], timeout=60.0)
     assert last, read_log('detector')  # the newest scan is always processed
-    probe.tester.spin_until(lambda: False, 2.5)  # diagnostics (1 Hz) catch up with the burst
+    assert probe.wait_report_after(time.time_ns())  # counters of the whole burst
     new_received = probe.counter('received') - received
     new_drops = probe.counter('dropped') - dropped
     outputs = {stamp_of(m) for m in probe.keypoints} & {first, *stamps}
@@ -299,110 +367,91 @@ def _burst_against_a_busy_worker(probe, process, scans, held, lifecycle, paramet
     assert _rss_mb(process.pid) - rss_before < 150.0
 
 
-def _wait_until_steady(probe, counter: str, quiet_s: float = 2.5, timeout: float = 20.0) -> None:
-    """Spin until a diagnostics counter has not changed for ``quiet_s`` (reports come at 1 Hz)."""
-    value, since = probe.counter(counter), time.monotonic()
-    deadline = since + timeout
-    while time.monotonic() < deadline and time.monotonic() - since < quiet_s:
-        probe.tester.spin_until(lambda: False, 0.25)
-        if probe.counter(counter) != value:
-            value, since = probe.counter(counter), time.monotonic()
-
-
-def test_the_node_answers_while_it_loads_its_weights(tester, weights, scans, tmp_path):
+def test_the_node_answers_while_it_loads_its_weights(tester, processes, held_weights, scans):
     """A configure that waits for its weights file: get_state and parameters still answer.
 
     A parameter set during the load is applied from the first scan.
     """
-    held = tmp_path / 'featnet_held.pt'
-    shutil.copyfile(weights, held)
-    name = 'skd_detector_slow'
-    args = [
-        *COMMON_ARGS,
-        '-p', 'autostart:=false',
-        '-p', f'featnet_weights:={held}',
-        '-p', 'qos_reliability:=reliable',
-        '-r', f'__node:={name}',
-        '-r', 'points:=/slow/points',
-        '-r', 'skd/keypoints:=/slow/keypoints',
-        '-r', 'skd/descriptors:=/slow/descriptors',
-    ]  # fmt: skip
-    with node_process('skd_detector', args, 'detector_slow'):
-        lifecycle = LifecycleClient(tester, name)
-        parameters = ParameterClient(tester, name)
-        assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S), read_log('detector_slow')
-        assert parameters.get('num_keypoints') == [K]
-        probe = Probe(tester, '/slow/points', name)
-        probe.keypoints = tester.inbox(PointCloud2, '/slow/keypoints')
-        probe.descriptors = tester.inbox(PointCloud2, '/slow/descriptors')
-        with FileLease(held) as lease:
-            configure = lifecycle.change_async('configure')
-            # the load has begun, and waits for the file
-            assert tester.spin_until(lease.opened, SCAN_TIMEOUT_S), read_log('detector_slow')
-            for _ in range(3):
-                assert lifecycle.state(timeout=ANSWER_S) == 'configuring'
-            assert parameters.get('featnet_weights', timeout=ANSWER_S) == [str(held)]
-            (result,) = parameters.set(timeout=ANSWER_S, num_keypoints=40)
-            assert result.successful, result.reason
-            assert not configure.done()
-        assert tester.spin_until(configure.done, START_TIMEOUT_S), read_log('detector_slow')
-        assert configure.result().success, read_log('detector_slow')
-        assert lifecycle.state() == 'inactive'
-        assert lifecycle.change('activate')
-        output = probe.request(cloud(scans[0][0]))
-        assert output, read_log('detector_slow')
-        assert output[0].width == 40  # the change made while loading
-
-
-def test_lifecycle_through_services(tester, weights, scans):
-    """autostart:=false; a failed configure; configure, activate, deactivate, cleanup."""
-    args = [
-        *COMMON_ARGS,
-        '-p', 'autostart:=false',
-        '-p', 'featnet_weights:=/nonexistent/featnet.pt',
-        '-p', 'qos_reliability:=reliable',  # best effort loses MB clouds that UDP fragments
-        '-r', '__node:=skd_detector_lc',
-        '-r', 'points:=/lc/points',
-        '-r', 'skd/keypoints:=/lc/keypoints',
-        '-r', 'skd/descriptors:=/lc/descriptors',
-    ]  # fmt: skip
-    with node_process('skd_detector', args, 'detector_lc') as process:
-        lifecycle = LifecycleClient(tester, 'skd_detector_lc')
-        assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S), read_log('detector_lc')
-        probe = Probe(tester, '/lc/points', 'skd_detector_lc')
-        probe.keypoints = tester.inbox(PointCloud2, '/lc/keypoints')
-        probe.descriptors = tester.inbox(PointCloud2, '/lc/descriptors')
-        assert lifecycle.state() == 'unconfigured'
-
-        assert lifecycle.change('configure') is False  # the weights file does not exist
-        assert lifecycle.state() == 'unconfigured'
-        assert process.poll() is None
-        assert 'configure failed' in read_log('detector_lc')
-
-        (result,) = tester.set_parameters('skd_detector_lc', featnet_weights=str(weights))
+    held, name = held_weights, 'skd_detector_slow'
+    lifecycle = LifecycleClient(tester, name)
+    parameters = ParameterClient(tester, name)
+    assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S), read_log('detector_slow')
+    assert parameters.get('num_keypoints') == [K]
+    probe = Probe(tester, '/slow/points', name)
+    probe.keypoints = tester.inbox(PointCloud2, '/slow/keypoints')
+    probe.descriptors = tester.inbox(PointCloud2, '/slow/descriptors')
+    with FileLease(held) as lease:
+        configure = lifecycle.change_async('configure')
+        # the load has begun, and waits for the file
+        assert tester.spin_until(lease.opened, SCAN_TIMEOUT_S), read_log('detector_slow')
+        for _ in range(3):
+            assert lifecycle.state(timeout=ANSWER_S) == 'configuring'
+        assert parameters.get('featnet_weights', timeout=ANSWER_S) == [str(held)]
+        (result,) = parameters.set(timeout=ANSWER_S, num_keypoints=40)
         assert result.successful, result.reason
-        assert lifecycle.change('configure')
-        assert lifecycle.state() == 'inactive'
-        stamp = probe.publish(cloud(scans[0][0]))
-        assert probe.wait_output(stamp, timeout=3.0) is None  # inactive: no output
+        assert not configure.done()
+    assert tester.spin_until(configure.done, START_TIMEOUT_S), read_log('detector_slow')
+    assert configure.result().success, read_log('detector_slow')
+    assert lifecycle.state() == 'inactive'
+    assert lifecycle.change('activate')
+    output = probe.request(cloud(scans[0][0]))
+    assert output, read_log('detector_slow')
+    assert output[0].width == 40  # the change made while loading
+    processes['detector_slow'].send_signal(signal.SIGINT)  # it stops while the next test runs
 
-        assert lifecycle.change('activate')
-        assert lifecycle.state() == 'active'
-        assert probe.request(cloud(scans[0][0])), read_log('detector_lc')
 
-        assert lifecycle.change('deactivate')
-        assert lifecycle.state() == 'inactive'
-        stamp = probe.publish(cloud(scans[1][0]))
-        assert probe.wait_output(stamp, timeout=3.0) is None
+def test_lifecycle_through_services(tester, processes, weights, scans):
+    """autostart:=false; a failed configure; configure, activate, deactivate, cleanup."""
+    process = processes['detector_lc']
+    lifecycle = LifecycleClient(tester, 'skd_detector_lc')
+    assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S), read_log('detector_lc')
+    probe = Probe(tester, '/lc/points', 'skd_detector_lc')
+    probe.keypoints = tester.inbox(PointCloud2, '/lc/keypoints')
+    probe.descriptors = tester.inbox(PointCloud2, '/lc/descriptors')
+    assert lifecycle.state() == 'unconfigured'
 
-        assert lifecycle.change('cleanup')
-        assert lifecycle.state() == 'unconfigured'
-        assert lifecycle.change('configure')  # configurable again after cleanup
+    assert lifecycle.change('configure') is False  # the weights file does not exist
+    assert lifecycle.state() == 'unconfigured'
+    assert process.poll() is None
+    assert 'configure failed' in read_log('detector_lc')
 
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=20) == 0
+    (result,) = tester.set_parameters('skd_detector_lc', featnet_weights=str(weights))
+    assert result.successful, result.reason
+    assert lifecycle.change('configure')
+    assert lifecycle.state() == 'inactive'
+    unheard = probe.publish(cloud(scans[0][0]))  # inactive: no output
+    _activate_and_request(lifecycle, probe, cloud(scans[0][0]), 'detector_lc')
+    assert not probe.answered(unheard)
+
+    assert lifecycle.change('deactivate')
+    assert lifecycle.state() == 'inactive'
+    unheard = probe.publish(cloud(scans[1][0]))  # inactive again: no output
+    _activate_and_request(lifecycle, probe, cloud(scans[1][0]), 'detector_lc')
+    assert not probe.answered(unheard)
+    assert lifecycle.change('deactivate')
+
+    assert lifecycle.change('cleanup')
+    assert lifecycle.state() == 'unconfigured'
+    assert lifecycle.change('configure')  # configurable again after cleanup
+
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=20) == 0
     log = read_log('detector_lc')
     assert 'Traceback' not in log, log
+
+
+def _activate_and_request(
+    lifecycle: LifecycleClient, probe: Probe, msg: PointCloud2, log: str
+) -> None:
+    """Activate; the node (its log: ``log``) answers ``msg``.
+
+    One worker and one writer per output topic: an output of a scan sent before (while
+    inactive) would have come in before this answer.
+    """
+    assert lifecycle.change('activate')
+    assert lifecycle.state() == 'active'
+    assert probe.tester.spin_until(lambda: probe.publisher.get_subscription_count(), 30.0)
+    assert probe.request(msg), read_log(log)
 
 
 def test_config_file_matches_the_declared_defaults(tester):

@@ -6,6 +6,9 @@ site) come from the shipped pipeline in this process; the nodes are real process
 
 from __future__ import annotations
 
+import signal
+from contextlib import ExitStack
+
 import numpy as np
 import pytest
 
@@ -86,7 +89,6 @@ def test_a_saved_map_relocalises_a_restarted_node_and_a_bad_one_is_refused(tmp_p
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import PointCloud2
 
-    first, second = _walk(seed=21, scans=36), _walk(seed=22, scans=12)
     map_path = tmp_path / 'walk.mcap'
     tester = ros.RosTester(ros.random_domain(), 'map_tester')
     try:
@@ -94,21 +96,41 @@ def test_a_saved_map_relocalises_a_restarted_node_and_a_bad_one_is_refused(tmp_p
         poses = tester.inbox(PoseStamped, '/skd/map/pose')
         mapping = ['-p', 'mapping:=true', '-p', f'map_save_path:={map_path}', '-p',
                    'publish_tf:=false']  # fmt: skip
-        with ros.node_process('skd_registration', mapping, 'map_build'):
+        with ExitStack() as stack:
+            build = stack.enter_context(ros.node_process('skd_registration', mapping, 'map_build'))
+            first, second = _walk(seed=21, scans=36), _walk(seed=22, scans=12)  # while it starts
             lifecycle = ros.LifecycleClient(tester, 'skd_registration')
             assert lifecycle.wait_for('active', START_TIMEOUT_S), ros.read_log('map_build')
             built = _feed(ros, tester, publisher, poses, first, 100)
             assert all(built.values()), ros.read_log('map_build')
             assert {m.header.frame_id for m in built.values()} == {'map'}
-            assert lifecycle.change('deactivate'), ros.read_log('map_build')
-        saved = load_map(map_path)
-        assert len(saved) >= 10 and 'map saved to' in ros.read_log('map_build')
+            assert lifecycle.change('deactivate'), ros.read_log('map_build')  # saves the map
+            saved = load_map(map_path)
+            assert len(saved) >= 10 and 'map saved to' in ros.read_log('map_build')
 
-        poses.clear()
-        with ros.node_process('skd_registration', ['-p', f'map_file:={map_path}'], 'map_use'):
+            # The node with a broken map (its own name) starts while the builder stops.
+            broken = tmp_path / 'broken.mcap'
+            broken.write_bytes(map_path.read_bytes()[:200])
+            bad_args = ['-p', f'map_file:={broken}', '-r', '__node:=skd_registration_bad']
+            bad = stack.enter_context(ros.node_process('skd_registration', bad_args, 'map_bad'))
+            build.send_signal(signal.SIGINT)
+            build.wait(timeout=30)
+
+            poses.clear()
+            use_args = ['-p', f'map_file:={map_path}']
+            use = stack.enter_context(ros.node_process('skd_registration', use_args, 'map_use'))
             lifecycle = ros.LifecycleClient(tester, 'skd_registration')
             assert lifecycle.wait_for('active', START_TIMEOUT_S), ros.read_log('map_use')
             fixes = _feed(ros, tester, publisher, poses, second, 300)
+
+            lifecycle = ros.LifecycleClient(tester, 'skd_registration_bad')
+            assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S)
+            assert tester.spin_until(lambda: 'broken.mcap' in ros.read_log('map_bad'), 30.0)
+            assert lifecycle.state() == 'unconfigured'  # still up, answering
+            for process in (use, bad):  # both shut down at the same time
+                process.send_signal(signal.SIGINT)
+            for process in (use, bad):
+                process.wait(timeout=30)
         errors = [
             pose_errors(_matrix(fixes[(300 + k, 0)].pose), _in_map(saved, first, truth))
             for k, (_, truth) in enumerate(second)
@@ -117,14 +139,6 @@ def test_a_saved_map_relocalises_a_restarted_node_and_a_bad_one_is_refused(tmp_p
         good = [e.rte_m < 0.5 and e.rre_deg < 2.0 for e in errors]
         assert len(errors) >= 10 and np.mean(good) >= 0.8, errors
         assert 'localising in' in ros.read_log('map_use')
-
-        broken = tmp_path / 'broken.mcap'
-        broken.write_bytes(map_path.read_bytes()[:200])
-        with ros.node_process('skd_registration', ['-p', f'map_file:={broken}'], 'map_bad'):
-            lifecycle = ros.LifecycleClient(tester, 'skd_registration')
-            assert lifecycle.wait_for('unconfigured', START_TIMEOUT_S)
-            assert tester.spin_until(lambda: 'broken.mcap' in ros.read_log('map_bad'), 30.0)
-            assert lifecycle.state() == 'unconfigured'  # still up, answering
     finally:
         tester.close()
 
