@@ -41,7 +41,6 @@ class FastConfig:
 
     scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     hidden: int = 64
-    relative_counts: bool = False  # each scale's log point count less its median in the scan
 
     def __post_init__(self) -> None:
         if not self.scales or min(self.scales) <= 0 or self.hidden < 1:
@@ -235,22 +234,9 @@ class SkdFastNet(nn.Module):
             x = ONEDNN_LINEAR(x, layer.weight, layer.bias, 'relu', [], '')
         return last(x).squeeze(-1)
 
-    def features(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """Return the student's input (M, F) at the points ``rows`` of ``cloud`` (None: all).
-
-        ``relative_counts``: a scan's density scales every neighbourhood's count alike, so the
-        log counts less their median over the rows (a uniform sample in training) do not move
-        when a driver or the range thins the points.
-        """
-        features = shape_features(cloud, self.config.scales, rows)
-        if self.config.relative_counts and len(features):
-            counts = features[:, 2::SCALE_FEATURES]
-            features[:, 2::SCALE_FEATURES] = counts - counts.median(dim=0).values
-        return features
-
     def score(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """Logits (M,) of the points ``rows`` of ``cloud`` (N,3) (None: every point)."""
-        return self(self.features(cloud, rows))
+        return self(shape_features(cloud, self.config.scales, rows))
 
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, skd_sha256: str, featnet_sha256: str, **metadata) -> None:

@@ -188,14 +188,9 @@ def _run_skd(args: argparse.Namespace) -> None:
 
 FAST = (*(f'data.pairs.{name}' for name in SKD_DATA if name != 'cache'), 'data.cache', 'seed',
         'threads', 'max_minutes', 'data.skd_weights', 'out', 'lr', 'batch', 'label_weight',
-        'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden',
-        'student.relative_counts')  # fmt: skip
+        'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden')  # fmt: skip
 # skd_ros.nn.skd_fast_net.FastConfig, outside skd_ros.train, carries no help of its own
-FAST_HELPS = {
-    'student.scales': 'feature scales, m',
-    'student.hidden': 'MLP width',
-    'student.relative_counts': 'point counts relative to the scan median',
-}
+FAST_HELPS = {'student.scales': 'feature scales, m', 'student.hidden': 'MLP width'}
 
 
 def _add_fast(sub: argparse._SubParsersAction) -> None:
