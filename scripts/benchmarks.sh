@@ -92,6 +92,21 @@ wide() {
     --num-keypoints 512 --no-progress --out "$o/baselines/kitti00_wide"
   # [wide-4]
   "$BIN/python" scripts/density_table.py | tee "$o/density.md"
+  # [wide-5a]
+  "$BIN/python" scripts/registration_defaults.py --sets "$o/default/sets" | tee "$o/registration.md"
+  # [wide-5b] the worlds of wide_validation.sh's simulated sets, 0.5-3 m apart
+  local spec name seed sensor world rig
+  for spec in "vlp16_handheld_construction 26001 vlp16 construction handheld" \
+    "os0_legged_indoor 26002 os0-128 indoor legged" "hdl64_car_urban 26003 hdl64 urban car" \
+    "xt32_handheld_forest 26004 xt32 forest handheld"; do
+    read -r name seed sensor world rig <<<"$spec"
+    if [ ! -f "$o/close/$name/pairs.txt" ]; then
+      "$BIN/skd_simulate" --out "$o/close/$name" --pairs 15 --pair-distance 0.5:3 --seed "$seed" \
+        --sensor "$sensor" --world "$world" --rig "$rig" --overwrite
+    fi
+  done
+  "$BIN/python" scripts/registration_defaults.py --sets "$o/default/sets" --close "$o/close" \
+    --k 512 | tee "$o/registration_close.md"
 }
 
 speed() {
