@@ -90,6 +90,12 @@ wide() {
   "$BIN/skd_replay" "$KW" --pairs "$KW/pairs_refined.txt" --random-yaw \
     --detectors skd_fast,skd,featnet,random --reference skd_fast+fpfh,kiss-matcher \
     --num-keypoints 512 --no-progress --out "$o/baselines/kitti00_wide"
+  # [wide-3b]
+  bash scripts/wide_validation.sh "$o/fpfh" --detectors skd_fast,skd_fast+fpfh --reference none \
+    | tee "$o/fpfh_table.md"
+  "$BIN/skd_replay" "$KW" --pairs "$KW/pairs_refined.txt" --random-yaw \
+    --detectors skd_fast,skd_fast+fpfh --reference none --num-keypoints 512 --no-progress \
+    --out "$o/fpfh/kitti00_wide"
   # [wide-4]
   "$BIN/python" scripts/density_table.py | tee "$o/density.md"
   # [wide-5a]
