@@ -242,3 +242,14 @@ def test_each_option_is_a_config_field_read_back_into_the_config():
     seeded = train.fast_config(parser.parse_args(['--seed', '3', '--threads', '1']))
     assert seeded.seed == 3 and seeded.data.pairs.threads == 1
     assert seeded.data.pairs.seed == fast.data.pairs.seed, 'every seed distils on the same pairs'
+
+
+def test_cached_pairs_of_another_seed_go_to_another_folder():
+    """The seed draws the cached pairs: a cache of one seed is never read by a run of another."""
+    from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
+    from skd_ros.train.skd_data import SkdDataConfig, cache_dir
+
+    assert cache_dir(SkdDataConfig(seed=0)) != cache_dir(SkdDataConfig(seed=1))
+    fast = FastDataConfig()
+    other = replace(fast, pairs=replace(fast.pairs, seed=1))
+    assert fast_cache_dir(fast) != fast_cache_dir(other)

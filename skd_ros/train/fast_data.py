@@ -5,7 +5,7 @@ copies, simulated sweeps of the ``sim_sources`` streams; the same validation rul
 the preprocessed cloud, and at every candidate the teacher's logit and the 3DFeat-Net
 descriptor (the student's features are computed from the cloud when training, so that a new
 feature design needs no new teacher pass). Cached under ``<cache>/<skd sha256[:12]>_c<num_
-candidates>_<sim_sources>/pair_NNNNN.pt`` (resumable: existing files are kept). kitti00 is
+candidates>_<sim_sources>_s<seed>/pair_NNNNN.pt`` (resumable: existing files are kept). kitti00 is
 never read here.
 """
 
@@ -38,9 +38,9 @@ class FastDataConfig:
 
 
 def fast_cache_dir(config: FastDataConfig) -> Path:
-    """Cache folder: the teacher's SHA-256 prefix, the candidates, the simulated streams."""
+    """Cache folder: the teacher's SHA-256 prefix, the candidates, the streams, the pairs' seed."""
     p = config.pairs
-    name = f'{file_sha256(config.skd_weights)[:12]}_c{p.num_candidates}_{p.sim_sources}'
+    name = f'{file_sha256(config.skd_weights)[:12]}_c{p.num_candidates}_{p.sim_sources}_s{p.seed}'
     return Path(config.cache) / name
 
 

@@ -1,7 +1,7 @@
 """Cached training pairs for SKD: per-candidate saliency, descriptors and positions, with poses.
 
 SKD is trained for a fixed 3DFeat-Net, so everything that depends only on it is computed once
-per cloud and cached under ``<cache>/<featnet sha256[:12]>_c<num_candidates>_<sim_sources>/
+per cloud and cached under ``<cache>/<featnet sha256[:12]>_c<num_candidates>_<sim_sources>_s<seed>/
 pair_NNNNN.pt`` (resumable: existing files are kept). Pair ``i`` is self-supervised real (even
 ``i``: a ``real_scans/`` scan against a rigidly moved (random yaw, <= 3 m shift, small
 roll/pitch), 80 %-resampled, jittered copy) or simulated (odd ``i``: the
@@ -75,9 +75,12 @@ class SkdDataConfig:
 
 
 def cache_dir(config: SkdDataConfig) -> Path:
-    """Cache folder: the 3DFeat-Net's SHA-256 prefix, the candidates, the simulated streams."""
+    """Cache folder: the 3DFeat-Net's SHA-256 prefix, the candidates, the streams, the seed.
+
+    The seed draws the pairs, so a run of another seed never reads this one's.
+    """
     name = f'{file_sha256(config.featnet_weights)[:12]}_c{config.num_candidates}'
-    return Path(config.cache) / f'{name}_{config.sim_sources}'
+    return Path(config.cache) / f'{name}_{config.sim_sources}_s{config.seed}'
 
 
 def _moved_copy(scan: np.ndarray, config: SkdDataConfig, rng: np.random.Generator):
