@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import zipfile
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -81,6 +82,40 @@ def check_weights_file(path: str | Path) -> None:
         raise WeightsError(f'{path}: not a torch weights file (no readable zip: {exc})') from None
     if bad is not None:
         raise WeightsError(f'{path}: corrupt weights file (record {bad} fails its CRC check)')
+
+
+def save_weights(model: nn.Module, path: str | Path, **fields) -> None:
+    """Write ``model``'s config, its fp32 state dict and ``fields`` (metadata, ...) to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        k: v.detach().float().cpu() if v.is_floating_point() else v.cpu()
+        for k, v in model.state_dict().items()
+    }
+    torch.save({'config': asdict(model.config), 'state_dict': state, **fields}, path)
+
+
+def load_weights(
+    path: str | Path, kind: str, build: Callable[[dict], nn.Module], keys: tuple[str, ...] = ()
+) -> nn.Module:
+    """Return the model ``build(config)`` makes from a ``save_weights`` file, its state loaded.
+
+    ``model.metadata``: the file's metadata and its string fields ``keys``. A missing, corrupt
+    or unreadable file, or one that does not fit, is a ``WeightsError`` naming ``kind``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f'{path}: {kind} weights file not found')
+    check_weights_file(path)
+    try:
+        blob = torch.load(path, map_location='cpu', weights_only=True)
+        model = build(blob['config'])
+        model.load_state_dict(blob['state_dict'])
+        stored = {key: str(blob[key]) for key in keys}
+    except Exception as exc:  # unpickling/shape/key problems all mean a bad file
+        raise WeightsError(f'{path}: not a valid {kind} weights file ({exc})') from exc
+    model.metadata = {**blob.get('metadata', {}), **stored}
+    return model
 
 
 def config_from_dict(cls: type, values: dict, **extra):
@@ -281,28 +316,10 @@ class FeatNet(nn.Module):
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, **metadata) -> None:
         """Write config, fp32 state dict and ``metadata`` (steps, seed, ...) to ``path``."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {
-            k: v.detach().float().cpu() if v.is_floating_point() else v.cpu()
-            for k, v in self.state_dict().items()
-        }
-        torch.save(
-            {'config': asdict(self.config), 'state_dict': state, 'metadata': metadata}, path
-        )
+        save_weights(self, path, metadata=metadata)
 
     @classmethod
     def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = 'cpu') -> FeatNet:
         """Load weights written by ``save`` -> model in eval mode on ``device``."""
-        path = Path(path)
-        if not path.is_file():
-            raise WeightsError(f'{path}: weights file not found')
-        check_weights_file(path)
-        try:
-            blob = torch.load(path, map_location='cpu', weights_only=True)
-            model = cls(config_from_dict(FeatNetConfig, blob['config']))
-            model.load_state_dict(blob['state_dict'])
-        except Exception as exc:  # any unpickling/shape/key problem is a bad weights file
-            raise WeightsError(f'{path}: not a valid FeatNet weights file ({exc})') from exc
-        model.metadata = blob.get('metadata', {})
+        model = load_weights(path, 'FeatNet', lambda c: cls(config_from_dict(FeatNetConfig, c)))
         return model.to(device).eval()

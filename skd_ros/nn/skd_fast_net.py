@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from skd_ros.nn import kernels, threads
-from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
+from skd_ros.nn.featnet import config_from_dict, load_weights, save_weights
 from skd_ros.nn.featnet_infer import ONEDNN_LINEAR
 from skd_ros.nn.ops import use_kernel
 from skd_ros.nn.skd_net import file_sha256
@@ -241,16 +241,8 @@ class SkdFastNet(nn.Module):
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, skd_sha256: str, featnet_sha256: str, **metadata) -> None:
         """Write config, state dict, the teacher's and 3DFeat-Net's SHA-256 and ``metadata``."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        blob = {
-            'config': asdict(self.config),
-            'state_dict': {k: v.detach().float().cpu() for k, v in self.state_dict().items()},
-            'skd_sha256': skd_sha256,
-            'featnet_sha256': featnet_sha256,
-            'metadata': metadata,
-        }
-        torch.save(blob, path)
+        save_weights(self, path, skd_sha256=skd_sha256, featnet_sha256=featnet_sha256,
+                     metadata=metadata)  # fmt: skip
 
     @classmethod
     def load(
@@ -264,18 +256,9 @@ class SkdFastNet(nn.Module):
         The student's score does not use the 3DFeat-Net, but it learnt which points suit that
         network's descriptors: another one still runs, with a warning.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise WeightsError(f'{path}: skd_fast weights file not found')
-        check_weights_file(path)
-        try:
-            blob = torch.load(path, map_location='cpu', weights_only=True)
-            model = cls(config_from_dict(FastConfig, blob['config']))
-            model.load_state_dict(blob['state_dict'])
-            shas = {k: str(blob[k]) for k in ('skd_sha256', 'featnet_sha256')}
-        except Exception as exc:  # unpickling/shape/key problems all mean a bad file
-            raise WeightsError(f'{path}: not a valid skd_fast weights file ({exc})') from exc
-        model.metadata = {**blob.get('metadata', {}), **shas}
+        model = load_weights(path, 'skd_fast', lambda c: cls(config_from_dict(FastConfig, c)),
+                             keys=('skd_sha256', 'featnet_sha256'))  # fmt: skip
+        shas = model.metadata
         if featnet_path is not None and file_sha256(featnet_path) != shas['featnet_sha256']:
             warnings.warn(
                 f'{path}: distilled for the 3DFeat-Net with sha256 '

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from skd_ros.nn.featnet import WeightsError, check_weights_file, config_from_dict
+from skd_ros.nn.featnet import WeightsError, config_from_dict, load_weights, save_weights
 from skd_ros.nn.saliency import check_layers
 from skd_ros.nn.xconv import ContextConfig, ContextNet
 
@@ -128,16 +128,7 @@ class SkdNet(nn.Module):
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, featnet_sha256: str, **metadata) -> None:
         """Write config, state dict, the 3DFeat-Net SHA-256 and ``metadata`` to ``path``."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().float().cpu() for k, v in self.state_dict().items()}
-        blob = {
-            'config': asdict(self.config),
-            'state_dict': state,
-            'featnet_sha256': featnet_sha256,
-            'metadata': metadata,
-        }
-        torch.save(blob, path)
+        save_weights(self, path, featnet_sha256=featnet_sha256, metadata=metadata)
 
     @classmethod
     def load(
@@ -151,25 +142,19 @@ class SkdNet(nn.Module):
 
         A mismatch raises ``WeightsError`` (``strict_featnet``) or warns.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise WeightsError(f'{path}: SKD weights file not found')
-        check_weights_file(path)
-        try:
-            blob = torch.load(path, map_location='cpu', weights_only=True)
-            raw = dict(blob['config'])
+
+        def build(raw: dict) -> SkdNet:
+            raw = dict(raw)
             context = ContextConfig(
                 **{
                     k: tuple(v) if isinstance(v, list) else v
                     for k, v in raw.pop('context').items()
                 }
             )
-            model = cls(config_from_dict(SkdConfig, raw, context=context))
-            model.load_state_dict(blob['state_dict'])
-            expected = str(blob['featnet_sha256'])
-        except Exception as exc:  # unpickling/shape/key problems all mean a bad file
-            raise WeightsError(f'{path}: not a valid SKD weights file ({exc})') from exc
-        model.metadata = {**blob.get('metadata', {}), 'featnet_sha256': expected}
+            return cls(config_from_dict(SkdConfig, raw, context=context))
+
+        model = load_weights(path, 'SKD', build, keys=('featnet_sha256',))
+        expected = model.metadata['featnet_sha256']
         if featnet_path is not None:
             actual = file_sha256(featnet_path)
             if actual != expected:
