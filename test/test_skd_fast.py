@@ -209,7 +209,7 @@ def test_sparser_copy_keeps_the_candidates_or_scores_them_at_their_cell_average(
     coarse, rows = sparser_copy(points, candidates, rng, voxel=edge)
     means, _ = voxel_downsample(points, edge)
     np.testing.assert_array_equal(coarse, means)
-    cells = np.floor(points / edge)
-    members = (cells[None] == np.floor(points[candidates] / edge)[:, None]).all(axis=2)
+    cells = np.floor(points.astype(np.float64) / edge)  # the voxel grid's float64 cells
+    members = (cells[None] == cells[candidates][:, None]).all(axis=2)
     expected = (members[..., None] * points[None]).sum(1) / members.sum(1, keepdims=True)
     np.testing.assert_allclose(coarse[rows], expected, atol=1e-5)

@@ -283,15 +283,24 @@ def _voxel_grid_kernel(
     return np.concatenate([g[0] for g in grids]), np.concatenate([g[1] for g in grids])
 
 
+def voxel_keys(points: torch.Tensor, voxel: float) -> torch.Tensor:
+    """Return the key (N,) of each point's ``voxel_downsample`` cell, in the cells' order.
+
+    Cells in float64, as both backends of the voxel grid compute them; one int64 per cell,
+    lexicographic in the cell relative to the lowest one.
+    """
+    cell = torch.floor(points.detach().double() / voxel).long()
+    cell = cell - cell.min(dim=0).values
+    ext = cell.max(dim=0).values + 1
+    return (cell[:, 0] * ext[1] + cell[:, 1]) * ext[2] + cell[:, 2]
+
+
 def _voxel_downsample_torch(
     points: torch.Tensor, voxel: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Return ``voxel_downsample``'s averages and nearest indices of (N,3), in torch."""
     p = points.detach().double()
-    cell = torch.floor(p / voxel).long()
-    cell = cell - cell.min(dim=0).values
-    ext = cell.max(dim=0).values + 1
-    key = (cell[:, 0] * ext[1] + cell[:, 1]) * ext[2] + cell[:, 2]  # lexicographic 1-D key
+    key = voxel_keys(p, voxel)
     _, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
     v = counts.shape[0]
     mean = torch.zeros(v, 3, dtype=torch.float64).index_add_(0, inverse, p) / counts[:, None]

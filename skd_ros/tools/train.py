@@ -205,8 +205,8 @@ def _add_fast(sub: argparse._SubParsersAction) -> None:
 def fast_config(args: argparse.Namespace) -> FastTrainConfig:
     """Return the run's config: ``--seed`` draws the student's weights and batches only.
 
-    The cache is SKD's pairs at their own seed (its folder is named by the teacher), so runs
-    of other seeds share it and see the same pairs.
+    The cache is SKD's pairs at their own seed (its folder names the teacher and that seed),
+    so runs of other seeds share it and see the same pairs.
     """
     cfg = parsed(FastTrainConfig(), args, FAST)
     pairs = replace(cfg.data.pairs, threads=cfg.threads)

@@ -5,7 +5,7 @@ targets) over random batches of the cached candidates of the training pairs, plu
 ``label_weight`` times SKD's own loss on its targets (``skd_loop``: balanced cross-entropy
 towards each cloud's rate of descriptor nearest neighbours within 1 m over its pairs), which
 the student may learn beyond the teacher. With ``sparse_copies``, each training cloud is also
-given thinned or voxelised (``sparse_copies``) with the same targets at its candidates, so
+given thinned or voxelised (``sparser_copy``) with the same targets at its candidates, so
 that the student's keypoints stay where they are when the input is sparser (a coarser driver
 grid, a scan taken from farther away). ``init_weights`` starts from a trained student (its
 feature standardisation kept), as ``skd_train adapt`` does from the shipped one; it is then
@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from skd_ros.jsonl import open_appending
-from skd_ros.nn.ops import voxel_downsample
+from skd_ros.nn.ops import voxel_downsample, voxel_keys
 from skd_ros.nn.skd_fast_net import FastConfig, SkdFastNet, shape_features
 from skd_ros.nn.skd_net import file_sha256
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
@@ -110,10 +110,7 @@ def sparser_copy(
     """
     if voxel > 0:
         sparse, nearest = voxel_downsample(points, voxel)
-        cells = np.floor(points / voxel).astype(np.int64)
-        cells -= cells.min(axis=0)
-        span = cells.max(axis=0) + 1
-        key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+        key = voxel_keys(torch.from_numpy(points), voxel).numpy()
         return sparse, np.searchsorted(key[nearest], key[candidates])  # voxels in cell order
     keep = rng.random(len(points)) < share
     keep[candidates] = True
