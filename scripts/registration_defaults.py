@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from skd_ros.metrics import registration_success
+from skd_ros.metrics import accepted_table, registration_success
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.registration import RansacConfig, accept, pose_errors, register
 from skd_ros.replay_run import ReplayConfig, build_pairs
@@ -91,9 +91,8 @@ def keypoints(configs: dict[str, ReplayConfig], k: int) -> list[dict]:
 
 
 def solve_row(pairs: list[dict], solver: str, mutual: bool, seed: int) -> dict[str, float]:
-    """Return the counts and median time of one way of registering ``pairs``."""
-    counts = {'success': 0, 'right': 0, 'wrong': 0, 'flipped': 0}
-    times = []
+    """Return ``metrics.accepted_table``, the pairs registered and the median solve time."""
+    rte, rre, accepted, times = [], [], [], []
     for pair in pairs:
         source, target = pair['source'], pair['target']
         start = time.perf_counter()
@@ -101,13 +100,15 @@ def solve_row(pairs: list[dict], solver: str, mutual: bool, seed: int) -> dict[s
                           RansacConfig(seed=seed), mutual=mutual, solver=solver)  # fmt: skip
         times.append(1000 * (time.perf_counter() - start))
         errors = pose_errors(result.transform, pair['T'])
-        good = bool(registration_success(errors.rte_m, errors.rre_deg))
-        accepted, _ = accept(result, source.xyz, target.xyz)
-        counts['success'] += good
-        counts['right'] += accepted and good
-        counts['wrong'] += accepted and not good
-        counts['flipped'] += accepted and errors.rre_deg > 90
-    return {**counts, 'ms': float(np.median(times))}
+        rte.append(errors.rte_m)
+        rre.append(errors.rre_deg)
+        accepted.append(accept(result, source.xyz, target.xyz)[0])
+    rte, rre = np.array(rte), np.array(rre)
+    return {
+        **accepted_table(rte, rre, accepted),
+        'success': int(registration_success(rte, rre).sum()),
+        'ms': float(np.median(times)),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
