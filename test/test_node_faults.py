@@ -296,9 +296,10 @@ def test_lifecycle_churn_under_a_live_stream_then_sigint_from_active(tester, pro
             assert lifecycle.change('cleanup'), cycle
             assert lifecycle.state() == 'unconfigured'
             threads.append(thread_count(process.pid))
-        # No thread left per cycle: a leak grows every cycle; a short-lived thread is seen
-        # now and then, and the executor's pool starts its second thread when first needed.
-        assert min(threads[cycles // 2 :]) <= max(threads[: cycles // 2]), threads
+        # No thread left per cycle: a leak adds one every cycle (11 over the run). A short-lived
+        # thread is seen now and then, and a pool (the executor's, DDS's) may start one more
+        # thread late in the run: allow two in all.
+        assert threads[-1] - threads[0] <= 2, threads
         graph = tester.node.count_publishers
         assert tester.spin_until(lambda: graph(f'/{name}/keypoints') == 0, 30.0) is not None
         seen = len(probe.keypoints)
