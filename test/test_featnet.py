@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F  # noqa: N812
 from conftest import shared_data
 
 from skd_ros.nn.featnet import (
@@ -14,6 +15,7 @@ from skd_ros.nn.featnet import (
     LinearBN,
     WeightsError,
     inference_dtype,
+    to_orientation_frame,
 )
 from skd_ros.nn.ops import voxel_downsample
 
@@ -105,6 +107,46 @@ def test_gradient_flows_to_input_positions():
     (acts[2] * acts[2]).sum().backward()
     assert torch.isfinite(pts.grad).all() and pts.grad.abs().sum() > 0
     assert centers.grad.abs().sum() > 0
+
+
+def _amax_forward(model: FeatNet, pts: torch.Tensor, centers: torch.Tensor) -> list:
+    """Return attention, orientation, descriptor pooled with ``amax`` (ties share gradients)."""
+    x = model.neighbourhoods(pts, centers)
+    d = x
+    for layer in model.det_mlp1[:-1]:
+        d = layer(d)
+    d = model.det_mlp2(F.relu(model.det_mlp1[-1].affine(d).amax(dim=2)))
+    orientation = F.normalize(model.orientation_head(d), dim=-1, eps=1e-8)
+    y = to_orientation_frame(x, orientation.unsqueeze(2))
+    for layer in model.desc_mlp1:
+        y = layer(y)
+    first, *rest = model.desc_mlp2
+    y = F.relu(first.affine_concat(y, y.amax(dim=2, keepdim=True)))
+    for layer in rest:
+        y = layer(y)
+    descriptor = F.normalize(model.desc_out(y.amax(dim=2)), dim=-1, eps=1e-8)
+    return [F.softplus(model.attention_head(d).squeeze(-1)), orientation, descriptor]
+
+
+def test_training_gradients_equal_the_amax_formula_with_padded_neighbourhoods():
+    # 150 points in a 20 m cube: most 2 m balls hold fewer than 64, so the ball query pads
+    # them with repeats (tied maxima); max-pooling with indices must train the same weights
+    model = FeatNet().double()
+    model.train()
+    pts = _cloud(150).double()
+    weights = [torch.randn(1, 40, *c, dtype=torch.float64) for c in ((), (2,), (32,))]
+    grads = []
+    centers = pts[:, :40]
+    for forward in (
+        lambda: list(model(pts, centers).values()),
+        lambda: _amax_forward(model, pts, centers),
+    ):
+        model.zero_grad()
+        outputs = forward()
+        sum((o * w).sum() for o, w in zip(outputs, weights, strict=True)).backward()
+        grads.append({n: q.grad.clone() for n, q in model.named_parameters()})
+    for name, grad in grads[0].items():
+        assert torch.allclose(grad, grads[1][name], rtol=1e-9, atol=1e-12), name
 
 
 def test_save_load_roundtrip(tmp_path):

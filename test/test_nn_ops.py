@@ -67,9 +67,10 @@ def test_knn_matches_brute_force_and_is_differentiable():
     assert torch.equal(idx_t, idx)
 
 
-def test_farthest_point_sampling_matches_reference_loop():
+@pytest.mark.parametrize('backend', ['numba', 'torch'])
+def test_farthest_point_sampling_matches_reference_loop(backend):
     pts = _cloud(300)
-    idx = farthest_point_sampling(pts.unsqueeze(0), 20)[0].tolist()
+    idx = farthest_point_sampling(pts.unsqueeze(0), 20, backend=backend)[0].tolist()
     p = pts.numpy().astype(np.float64)
     ref = [int(np.argmax(((p - p.mean(0)) ** 2).sum(1)))]
     best = np.full(300, np.inf)
@@ -78,6 +79,14 @@ def test_farthest_point_sampling_matches_reference_loop():
         ref.append(int(np.argmax(best)))
     assert idx == ref
     assert len(set(idx)) == 20
+
+
+def test_farthest_point_sampling_backends_agree_on_ties_and_batches():
+    # integer coordinates: many equal distances, where both take the lower row
+    pts = torch.round(torch.stack([_cloud(2000, seed=1), _cloud(2000, seed=2)]) * 2)
+    kernel = farthest_point_sampling(pts, 256, backend='numba')
+    assert torch.equal(kernel, farthest_point_sampling(pts, 256, backend='torch'))
+    assert all(len(set(row.tolist())) == 256 for row in kernel)
 
 
 def test_radius_nms_keeps_local_maxima_sorted_by_score():

@@ -5,7 +5,10 @@ in eval mode each Linear+BatchNorm pair runs as one folded Linear. Orientation c
 regressed unit vector (cos t, sin t) is a direction in the input frame, and the description
 branch rotates each neighbourhood by -t about z, so that rotating the cloud by a yaw and the
 orientation with it leaves the descriptor unchanged (the reference writes the rotation by +t;
-the sign only flips what the detector learns). The inference-only fused path (folded layers in
+the sign only flips what the detector learns). Max-pools over the samples use ``max`` with
+indices: its backward writes one sample per channel where ``amax``'s splits the gradient between
+ties through full-size masks (2x slower on CPU); the gradients are the same, since tied samples
+are the ball query's padded repeats of one point. The inference-only fused path (folded layers in
 cache-sized blocks, bf16, the analytic saliency) is ``skd_ros.nn.featnet_infer``.
 """
 
@@ -258,7 +261,7 @@ class FeatNet(nn.Module):
         for layer in self.det_mlp1[:-1]:
             x = layer(x)
         # max(relu(y)) == relu(max(y)) exactly (relu is monotone): ReLU on the pooled feature only
-        x = F.relu(self.det_mlp1[-1].affine(x).amax(dim=2))
+        x = F.relu(self.det_mlp1[-1].affine(x).max(dim=2).values)
         x = self.det_mlp2(x)
         attention = F.softplus(self.attention_head(x).squeeze(-1))
         orientation = F.normalize(self.orientation_head(x), dim=-1, eps=1e-8)
@@ -291,12 +294,12 @@ class FeatNet(nn.Module):
             x = layer(x)
             acts.append(x)
         first, *rest = self.desc_mlp2  # its input: [x, max over samples of x] per sample
-        x = F.relu(first.affine_concat(x, x.amax(dim=2, keepdim=True)), inplace=True)
+        x = F.relu(first.affine_concat(x, x.max(dim=2, keepdim=True).values), inplace=True)
         acts.append(x)
         for layer in rest:
             x = layer(x)
             acts.append(x)
-        x = self.desc_out(x.amax(dim=2))
+        x = self.desc_out(x.max(dim=2).values)
         acts.append(x)
         out = {'descriptor': F.normalize(x, dim=-1, eps=1e-8)}
         if return_activations:

@@ -374,6 +374,31 @@ def _nearest(points: np.ndarray, x: float, y: float, z: float) -> int:
 
 
 @_compiled()
+def farthest_point_sampling(points: np.ndarray, first: int, m: int) -> np.ndarray:
+    """Return ``skd_ros.nn.ops.farthest_point_sampling``'s m rows (m,) int64, from row ``first``.
+
+    Squared distances in float32 as the torch loop computes them; ties: the lower row.
+    """
+    n = points.shape[0]
+    best = np.full(n, np.inf, np.float32)
+    idx = np.empty(m, np.int64)
+    cur = first
+    for i in range(m):
+        idx[i] = cur
+        x, y, z = points[cur, 0], points[cur, 1], points[cur, 2]
+        far, far_d = 0, np.float32(-1.0)
+        for j in range(n):
+            dx, dy, dz = points[j, 0] - x, points[j, 1] - y, points[j, 2] - z
+            d = dx * dx + dy * dy + dz * dz
+            if d < best[j]:
+                best[j] = d
+            if best[j] > far_d:
+                far, far_d = j, best[j]
+        cur = far
+    return idx
+
+
+@_compiled()
 def grid_nms(points: np.ndarray, score: np.ndarray, edge: float) -> np.ndarray:
     """Return ``skd_ros.nn.ops.grid_nms``: each ``edge`` cube's best-scoring point, best first.
 

@@ -146,9 +146,8 @@ class TripletObjective(nn.Module):
         """-> descriptors, attention (None in stage 1), orientation (None in stage 1)."""
         if not stage2:
             return self.net.describe(support, centers, None)['descriptor'], None, None
-        det = self.net.detect(support, centers)
-        desc = self.net.describe(support, centers, det['orientation'])['descriptor']
-        return desc, det['attention'], det['orientation']
+        out = self.net(support, centers)  # one ball query for both branches
+        return out['descriptor'], out['attention'], out['orientation']
 
     def forward(self, b: dict[str, torch.Tensor], stage2: bool) -> dict[str, torch.Tensor]:
         """Loss terms of one batch of triplets (stage 2: with attention and orientation)."""
