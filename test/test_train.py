@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from conftest import shared_data
 
-from skd_ros.nn.featnet import FeatNet
+from skd_ros.nn.featnet import FeatNet, FeatNetConfig
 from skd_ros.sim import PairSampler, SamplerConfig
 from skd_ros.tools.train import main as train_main
 from skd_ros.train.checkpoint import load_checkpoint
@@ -220,7 +220,7 @@ def test_each_option_is_a_config_field_read_back_into_the_config():
                           (ContextTrainConfig(), train.CONTEXT), (SkdTrainConfig(), train.SKD),
                           (FastTrainConfig(), train.FAST)):  # fmt: skip
         parser = argparse.ArgumentParser()
-        train.add_options(parser, config, paths, train.FAST_HELPS)
+        train.add_options(parser, config, paths, train.MODEL_HELPS)
         assert all(action.help for action in parser._actions), type(config).__name__
         assert train.parsed(config, parser.parse_args([]), paths) == config
     default = AdaptConfig(input='')
@@ -232,9 +232,15 @@ def test_each_option_is_a_config_field_read_back_into_the_config():
     assert got == replace(default, input='walk', pair_distance_m=(0.5, 8.0), refine=False,
                           pair=replace(default.pair, sample_points=512), poses='p.txt',
                           max_minutes=2.0, resume=True)  # fmt: skip
+    parser = argparse.ArgumentParser()
+    train.add_options(parser, FeatNetTrainConfig(), train.FEATNET, train.MODEL_HELPS)
+    got = train.parsed(
+        FeatNetTrainConfig(), parser.parse_args(['--num-samples', '128']), train.FEATNET
+    )
+    assert got.model == replace(FeatNetConfig(), num_samples=128)
     fast = FastTrainConfig()
     parser = argparse.ArgumentParser()
-    train.add_options(parser, fast, train.FAST, train.FAST_HELPS)
+    train.add_options(parser, fast, train.FAST, train.MODEL_HELPS)
     args = parser.parse_args(['--scales', '1', '2', '--num-pairs', '9'])
     got = train.parsed(fast, args, train.FAST)
     assert got.student.scales == (1.0, 2.0) and got.data.pairs.num_pairs == 9

@@ -132,16 +132,24 @@ def _run_pairs(args: argparse.Namespace) -> None:
     print(f'pair cache: {build_pair_cache(args.out, cfg)}')
 
 
+# help of the model configs' fields (skd_ros.nn: no option metadata there)
+MODEL_HELPS = {
+    'model.num_samples': "points sampled from each 2 m ball (3DFeat-Net's 64)",
+    'student.scales': 'feature scales, m',
+    'student.hidden': 'MLP width',
+}
+
 FEATNET = ('data_root', 'out', 'seed', 'device', 'threads', 'batch_size', 'lr', 'stage1_steps',
            'max_steps', 'max_minutes', 'checkpoint_minutes', 'val_every', 'val_triplets',
            'margin', 'corr_weight', 'orient_weight', *PAIR_SIZES, 'pair.sim_fraction',
-           'sim_sources', 'init_weights', 'pair_cache', 'precision')  # fmt: skip
+           'sim_sources', 'init_weights', 'pair_cache', 'precision',
+           'model.num_samples')  # fmt: skip
 
 
 def _add_featnet(sub: argparse._SubParsersAction) -> None:
     ap = sub.add_parser('featnet', help='train 3DFeat-Net (two stages, weighted triplet loss)')
     ap.add_argument('--resume', default=None, help='run folder or checkpoint.pt to continue')
-    add_options(ap, FeatNetTrainConfig(), FEATNET)
+    add_options(ap, FeatNetTrainConfig(), FEATNET, MODEL_HELPS)
     ap.set_defaults(run=_run_featnet)
 
 
@@ -190,7 +198,6 @@ FAST = (*(f'data.pairs.{name}' for name in SKD_DATA if name != 'cache'), 'data.c
         'threads', 'max_minutes', 'data.skd_weights', 'out', 'lr', 'batch', 'label_weight',
         'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden')  # fmt: skip
 # skd_ros.nn.skd_fast_net.FastConfig, outside skd_ros.train, carries no help of its own
-FAST_HELPS = {'student.scales': 'feature scales, m', 'student.hidden': 'MLP width'}
 
 
 def _add_fast(sub: argparse._SubParsersAction) -> None:
@@ -198,7 +205,7 @@ def _add_fast(sub: argparse._SubParsersAction) -> None:
         'fast', help='distil the skd_fast student from SKD (builds its cached pairs first)'
     )
     ap.add_argument('--resume', action='store_true', help='continue from <out>/checkpoint.pt')
-    add_options(ap, FastTrainConfig(), FAST, FAST_HELPS)
+    add_options(ap, FastTrainConfig(), FAST, MODEL_HELPS)
     ap.set_defaults(run=_run_fast)
 
 
