@@ -24,7 +24,7 @@ from skd_ros.train.data import (
     sim_samplers,
     sim_validation_samplers,
 )
-from skd_ros.train.featnet_loop import FeatNetTrainConfig, TrainError
+from skd_ros.train.featnet_loop import FeatNetTrainConfig, TrainError, freeze_batch_norm
 from skd_ros.train.losses import (
     correspondence_nce,
     orientation_equivariance,
@@ -135,6 +135,25 @@ def test_config_validation():
         PairConfig(sim_fraction=1.5)
     with pytest.raises(TrainError, match='sim_sources'):
         FeatNetTrainConfig(sim_sources='mars')
+
+
+def test_frozen_batch_norm_keeps_its_statistics_while_the_weights_learn():
+    net = FeatNet()
+    net.train()
+    pts = torch.rand(1, 300, 3) * 10
+    with torch.no_grad():
+        net(pts, pts[:, :32])  # statistics other than the initial ones
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    freeze_batch_norm(net)
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+    net(pts, pts[:, :32])['descriptor'].sum().backward()
+    opt.step()
+    after = net.state_dict()
+    stats = [k for k in before if 'running' in k or 'num_batches' in k]
+    assert stats and all(torch.equal(before[k], after[k]) for k in stats)
+    assert not torch.equal(before['desc_out.bn.weight'], after['desc_out.bn.weight'])
+    with pytest.raises(TrainError, match='init-weights'):
+        FeatNetTrainConfig(freeze_bn=True)
 
 
 def test_two_step_training_writes_a_resumable_checkpoint(tmp_path):

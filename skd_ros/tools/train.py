@@ -142,7 +142,7 @@ MODEL_HELPS = {
 FEATNET = ('data_root', 'out', 'seed', 'device', 'threads', 'batch_size', 'lr', 'stage1_steps',
            'max_steps', 'max_minutes', 'checkpoint_minutes', 'val_every', 'val_triplets',
            'margin', 'corr_weight', 'orient_weight', *PAIR_SIZES, 'pair.sim_fraction',
-           'sim_sources', 'init_weights', 'pair_cache', 'precision',
+           'sim_sources', 'init_weights', 'pair_cache', 'precision', 'freeze_bn',
            'model.num_samples')  # fmt: skip
 
 

@@ -104,6 +104,13 @@ class FeatNetTrainConfig:
         default='',
         metadata={'help': 'simulated pairs from `skd_train pairs` DIR (default: simulated live)'},
     )
+    freeze_bn: bool = field(
+        default=False,
+        metadata={
+            'help': 'batch norm keeps the running statistics it starts with (its scale and '
+            'shift still learn): fine-tunes stay comparable step to step'
+        },
+    )
     precision: str = field(
         default='auto',
         metadata={
@@ -131,6 +138,8 @@ class FeatNetTrainConfig:
             raise TrainError(
                 f'sim_sources must be one of {sorted(SIM_SOURCES)}: {self.sim_sources!r}'
             )
+        if self.freeze_bn and not self.init_weights:
+            raise TrainError('freeze_bn keeps the running statistics of --init-weights: name them')
         if self.precision not in PRECISIONS:
             raise TrainError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')
 
@@ -162,6 +171,17 @@ class TripletObjective(nn.Module):
             out['orient'] = orientation_equivariance(orient_a, orient_p, b['R'])
             out['loss'] = out['loss'] + self.cfg.orient_weight * out['orient']
         return out
+
+
+def freeze_batch_norm(net: nn.Module) -> None:
+    """Normalise with the running statistics and stop updating them (the affine still learns).
+
+    Small batches of mixed sensors move the statistics with every step (momentum 0.1), so an
+    evaluation depends on the last few batches' domain; frozen, it depends on the weights.
+    """
+    for module in net.modules():
+        if isinstance(module, nn.BatchNorm1d):
+            module.eval()
 
 
 @torch.no_grad()
@@ -336,6 +356,8 @@ def train_featnet(
             opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
             sampler.config = replace(cfg.pair, random_yaw=True)
         net.train()
+        if cfg.freeze_bn:
+            freeze_batch_norm(net)
         batch = {k: v.to(device) for k, v in sampler.batch(cfg.batch_size).items()}
         with torch.autocast(
             torch.device(device).type,
