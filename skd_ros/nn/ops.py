@@ -177,7 +177,7 @@ def farthest_point_sampling(points: torch.Tensor, m: int, backend: str = 'auto')
 
     It starts from the point farthest from the centroid, so the result does not depend on the
     input order. On the CPU the loop runs as a compiled kernel (``KERNEL_BACKENDS``; the same
-    indices, ~15x faster than the torch loop's m small ops).
+    indices, ~13x faster than the torch loop's m small ops).
     """
     b, n, _ = points.shape
     if m > n:
@@ -185,11 +185,11 @@ def farthest_point_sampling(points: torch.Tensor, m: int, backend: str = 'auto')
     p = points.detach()
     first = (p - p.mean(dim=1, keepdim=True)).square().sum(-1).argmax(dim=1)
     if use_kernel(backend, p):
-        rows = [
+        picked = [
             kernels.farthest_point_sampling(_float32_array(q), int(f), m)
             for q, f in zip(p, first, strict=True)
         ]
-        return torch.from_numpy(np.stack(rows))
+        return torch.from_numpy(np.stack(picked))
     idx = torch.empty(b, m, dtype=torch.int64, device=p.device)
     rows = torch.arange(b, device=p.device)
     cur = first
