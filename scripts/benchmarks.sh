@@ -101,10 +101,9 @@ wide() {
   # [wide-5a]
   "$BIN/python" scripts/registration_defaults.py --sets "$o/default/sets" | tee "$o/registration.md"
   # [wide-5b] the worlds of wide_validation.sh's simulated sets, 0.5-3 m apart
-  local spec name seed sensor world rig
-  for spec in "vlp16_handheld_construction 26001 vlp16 construction handheld" \
-    "os0_legged_indoor 26002 os0-128 indoor legged" "hdl64_car_urban 26003 hdl64 urban car" \
-    "xt32_handheld_forest 26004 xt32 forest handheld"; do
+  local spec name seed sensor world rig worlds
+  mapfile -t worlds < <(grep -v '^#' scripts/validation_worlds.txt)
+  for spec in "${worlds[@]}"; do
     read -r name seed sensor world rig <<<"$spec"
     if [ ! -f "$o/close/$name/pairs.txt" ]; then
       "$BIN/skd_simulate" --out "$o/close/$name" --pairs 15 --pair-distance 0.5:3 --seed "$seed" \

@@ -30,8 +30,10 @@ from skd_ros.registration import RansacConfig, accept, pose_errors, register
 from skd_ros.replay_run import ReplayConfig, build_pairs
 
 REAL = Path('../shared/data/real_sequences')
-SIMULATED = ('vlp16_handheld_construction', 'os0_legged_indoor', 'hdl64_car_urban',
-             'xt32_handheld_forest')  # fmt: skip
+WORLDS = Path(__file__).with_name('validation_worlds.txt')  # the simulated sets, one per line
+SIMULATED = tuple(
+    line.split()[0] for line in WORLDS.read_text().splitlines() if not line.startswith('#')
+)
 SOLVES = (  # (row name, solver, mutual, RANSAC seed)
     ('RANSAC (seed 0)', 'ransac', False, 0),
     ('RANSAC (seed 1)', 'ransac', False, 1),

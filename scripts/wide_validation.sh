@@ -20,12 +20,7 @@ if [ ${#OPTIONS[@]} -eq 0 ]; then
 fi
 BIN=${BIN:-.venv/bin}
 DATA=../shared/data/real_sequences
-SETS=(
-  "vlp16_handheld_construction 26001 vlp16 construction handheld"
-  "os0_legged_indoor 26002 os0-128 indoor legged"
-  "hdl64_car_urban 26003 hdl64 urban car"
-  "xt32_handheld_forest 26004 xt32 forest handheld"
-)
+mapfile -t SETS < <(grep -v '^#' scripts/validation_worlds.txt)
 COMMON=(--random-yaw --num-keypoints 512 --no-progress)
 TABLE=()
 for spec in "${SETS[@]}"; do

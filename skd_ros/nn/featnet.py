@@ -7,9 +7,10 @@ branch rotates each neighbourhood by -t about z, so that rotating the cloud by a
 orientation with it leaves the descriptor unchanged (the reference writes the rotation by +t;
 the sign only flips what the detector learns). Max-pools over the samples use ``max`` with
 indices: its backward writes one sample per channel where ``amax``'s splits the gradient between
-ties through full-size masks (2x slower on CPU); the gradients are the same, since tied samples
-are the ball query's padded repeats of one point. The inference-only fused path (folded layers in
-cache-sized blocks, bf16, the analytic saliency) is ``skd_ros.nn.featnet_infer``.
+ties through full-size masks (40 % of a training step on a 2-core CPU); the gradients are the
+same, since tied samples are the ball query's padded repeats of one point. The inference-only
+fused path (folded layers in cache-sized blocks, bf16, the analytic saliency) is
+``skd_ros.nn.featnet_infer``.
 """
 
 from __future__ import annotations

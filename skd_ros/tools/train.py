@@ -197,7 +197,6 @@ def _run_skd(args: argparse.Namespace) -> None:
 FAST = (*(f'data.pairs.{name}' for name in SKD_DATA if name != 'cache'), 'data.cache', 'seed',
         'threads', 'max_minutes', 'data.skd_weights', 'out', 'lr', 'batch', 'label_weight',
         'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden')  # fmt: skip
-# skd_ros.nn.skd_fast_net.FastConfig, outside skd_ros.train, carries no help of its own
 
 
 def _add_fast(sub: argparse._SubParsersAction) -> None:
