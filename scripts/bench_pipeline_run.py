@@ -27,7 +27,7 @@ import torch
 
 import skd_ros
 from skd_ros.nn.featnet_infer import infer
-from skd_ros.nn.ops import grid_nms
+from skd_ros.nn.ops import ball_query, grid_nms
 from skd_ros.nn.skd_fast_net import shape_features
 from skd_ros.pipeline import Pipeline, PipelineConfig
 
@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--runs', type=int, default=20)
     p.add_argument('--scan', type=Path, default=SCAN)
     p.add_argument('--num-candidates', type=int, default=None)
+    p.add_argument('--describe-samples', type=int, default=None, help="default: the pipeline's")
     p.add_argument('--paced-seconds', type=float, default=0.0)
     p.add_argument('--rate', type=float, default=10.0, help='Hz, with --paced-seconds')
     p.add_argument('--featnet-weights', default=None, help='default: shipped')
@@ -58,7 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     fields = {'detector': args.detector}
     if args.precision != '-':
         fields['precision'] = args.precision
-    for name in ('num_candidates', 'featnet_weights', 'skd_weights', 'skd_fast_weights'):
+    for name in (
+        'num_candidates',
+        'describe_samples',
+        'featnet_weights',
+        'skd_weights',
+        'skd_fast_weights',
+    ):
         if getattr(args, name) is not None:
             fields[name] = getattr(args, name)
     pipeline = Pipeline(PipelineConfig(**fields))
@@ -114,14 +121,19 @@ def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, fl
     with torch.no_grad():
         prob = torch.sigmoid(detector.net(features))
     centers = cloud[grid_nms(cloud, prob, pipeline.config.nms_cell)[:k]]
+    samples = pipeline.config.describe_samples
     with torch.inference_mode():
         steps = {
             'crop + voxel grid': lambda: pipeline.preprocess(points),
             'shape features': lambda: shape_features(cloud, detector.net.config.scales),
             'student MLP': lambda: detector.net(features),
             'grid NMS': lambda: grid_nms(cloud, prob, pipeline.config.nms_cell),
-            'ball query': lambda: model._ball(cloud[None], centers[None]),
-            '3DFeat-Net': lambda: infer(model, cloud, centers, dtype=detector.dtype),
+            'ball query': lambda: ball_query(
+                cloud[None], centers[None], model.config.radius, samples
+            ),
+            '3DFeat-Net': lambda: infer(
+                model, cloud, centers, dtype=detector.dtype, num_samples=samples
+            ),
         }
         out = {}
         for name, step in steps.items():

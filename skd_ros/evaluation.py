@@ -451,6 +451,12 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         help='points scored per scan by the featnet/saliency/skd detectors',
     )
     parser.add_argument(
+        '--describe-samples',
+        type=int,
+        default=PipelineConfig.describe_samples,
+        help='points per 2 m ball of each descriptor (the 3DFeat-Net was trained with 64)',
+    )
+    parser.add_argument(
         '--nms-cell',
         type=float,
         default=PipelineConfig.nms_cell,
@@ -472,6 +478,7 @@ def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
         skd_weights=args.skd_weights,
         skd_fast_weights=args.skd_fast_weights,
         num_candidates=args.num_candidates,
+        describe_samples=args.describe_samples,
         nms_cell=args.nms_cell,
         precision=args.precision,
         **fields,

@@ -6,7 +6,8 @@ This is the one place where a scan enters and keypoints leave. Stages (``Pipelin
    seeded random subset of at most ``max_points``;
 2. detect: the configured detector chooses keypoints in the preprocessed cloud;
 3. describe: the shared 3DFeat-Net regresses the orientation at each keypoint and computes its
-   32-D descriptor there, whatever the detector.
+   32-D descriptor there, whatever the detector, from ``describe_samples`` points of each 2 m
+   ball (detectors that run the network score with the samples it was trained with).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ class PipelineConfig:
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
     max_points: int = 32_768  # cap after voxelisation (a KITTI scan has ~32k voxels)
     num_candidates: int = 4096  # points scored by attention/saliency (SKD is trained at 4096)
+    describe_samples: int = 128  # points per 2 m ball of a descriptor (the network trained at 64)
     device: str = 'cpu'
     precision: str = 'auto'  # detection branch: auto (bf16 where native), fp32, bf16
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
@@ -58,7 +60,7 @@ class PipelineConfig:
         detectors = available_detectors()
         if self.detector not in detectors:
             _fail('detector', self.detector, f'one of {detectors}')
-        for name in ('num_keypoints', 'max_points', 'num_candidates'):
+        for name in ('num_keypoints', 'max_points', 'num_candidates', 'describe_samples'):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 _fail(name, value, 'an integer >= 1')
@@ -146,6 +148,8 @@ class Pipeline:
         self.model = FeatNet.load(weights, device=self.config.device)
         self.detector = make_detector(self.config.detector, self.config)
         self.descriptor_dim = self.model.config.descriptor_dim
+        # a detector's descriptors or orientations are reused only if sampled as ours would be
+        self._reuse_selection = self.config.describe_samples == self.model.config.num_samples
 
     def preprocess(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return the cloud the detector sees (M,3) float32 and each point's input row (M,)."""
@@ -192,10 +196,11 @@ class Pipeline:
         timings['detect'] = _ms_since(start)
 
         start = time.perf_counter()
-        if selection.descriptor is not None:
+        if selection.descriptor is not None and self._reuse_selection:
             descriptor = selection.descriptor.float().cpu().numpy()
         else:
-            descriptor = self._describe(tensor, tensor[index], selection.orientation)
+            orientation = selection.orientation if self._reuse_selection else None
+            descriptor = self._describe(tensor, tensor[index], orientation)
         timings['describe'] = _ms_since(start)
         index = index.cpu().numpy()
         return Keypoints(
@@ -225,7 +230,12 @@ class Pipeline:
             return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
         with torch.inference_mode():
             out = infer(
-                self.model, cloud, centers, dtype=self.detector.dtype, orientation=orientation
+                self.model,
+                cloud,
+                centers,
+                dtype=self.detector.dtype,
+                orientation=orientation,
+                num_samples=self.config.describe_samples,
             )
         return out['descriptor'].float().cpu().numpy()
 

@@ -201,6 +201,10 @@ def test_skd_map_builds_prints_and_localises_a_recording(tmp_path, capsys):
     assert skd_map.main(['info', str(map_path)]) == 0
     printed = capsys.readouterr().out
     assert 'keyframes:' in printed and 'MB per 100 keyframes' in printed
+    assert 'describe_samples: 128' in printed
+    assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(tmp_path / 'x'),
+                         '--describe-samples', '64', '--no-progress']) == 2  # fmt: skip
+    assert 'described with 128 samples' in capsys.readouterr().err
     out = tmp_path / 'localised'
     assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(out),
                          '--kidnap-at', '4', '--kiss-matcher', str(drive),

@@ -50,6 +50,7 @@ def _scene(n: int = 6000, seed: int = 0) -> np.ndarray:
         ('nms_radius', float('inf')),
         ('max_points', 0),
         ('num_candidates', True),
+        ('describe_samples', 0),
         ('seed', -1),
         ('device', 'tpu'),
         ('precision', 'fp16'),
@@ -172,15 +173,41 @@ def test_pipeline_tiny_or_empty_input_never_raises(untrained_weights, detector, 
     assert len(pipeline.run(np.full((3, 3), np.nan, np.float32))) == 0
 
 
+@pytest.mark.parametrize('describe_samples', [64, 128])
 @pytest.mark.parametrize('detector', ['random', 'featnet', 'saliency', 'elf', 'skd'])
-def test_describe_at_matches_run(untrained_weights, detector):
-    """Descriptors that detectors hand on (orientation, saliency pass) equal a fresh forward."""
+def test_describe_at_matches_run(untrained_weights, detector, describe_samples):
+    """What detectors hand on (orientation, saliency pass) equals a fresh forward.
+
+    At a sample count other than the network's 64 the pipeline regresses both at that count.
+    """
     pipeline = Pipeline(PipelineConfig(detector=detector, featnet_weights=untrained_weights,
-                                       num_keypoints=20, num_candidates=600))  # fmt: skip
-    points = _scene()
+                                       num_keypoints=20, num_candidates=600,
+                                       describe_samples=describe_samples))  # fmt: skip
+    points = _scene(40_000)  # > 128 points in most 2 m balls: the sample counts differ
     result = pipeline.run(points)
     np.testing.assert_allclose(pipeline.describe_at(points, result.xyz), result.descriptor,
                                atol=1e-5)  # fmt: skip
+
+
+@pytest.mark.parametrize('detector', ['random', 'featnet', 'skd'])
+def test_describe_samples_change_the_descriptors_not_the_keypoints(untrained_weights, detector):
+    """Detectors score with the network's trained 64 samples whatever ``describe_samples``."""
+    points = _scene(40_000)
+    runs = {
+        samples: Pipeline(
+            PipelineConfig(
+                detector=detector,
+                featnet_weights=untrained_weights,
+                num_keypoints=20,
+                num_candidates=600,
+                describe_samples=samples,
+            )  # fmt: skip
+        ).run(points)
+        for samples in (64, 128)
+    }
+    np.testing.assert_array_equal(runs[64].index, runs[128].index)
+    np.testing.assert_array_equal(runs[64].score, runs[128].score)
+    assert np.abs(runs[64].descriptor - runs[128].descriptor).max() > 0.01  # rounding: 1e-6
 
 
 # -- real data, shipped weights -------------------------------------------------------------

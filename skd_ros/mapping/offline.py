@@ -87,6 +87,7 @@ def build_map(
     info = {
         'detector': config.pipeline.detector,
         'num_keypoints': str(config.num_keypoints),
+        'describe_samples': str(config.pipeline.describe_samples),
         'poses': 'given' if use_poses else 'odometry + loop closure',
         'source': str(recording.path),
     }
@@ -135,7 +136,7 @@ def describe_map(keypoint_map: KeypointMap) -> str:
         f'memory:       {keypoint_map.nbytes / 2**20:.2f} MB '
         f'({keypoint_map.nbytes / 2**20 / len(keypoint_map) * 100:.1f} MB per 100 keyframes)',
     ]
-    lines += [f'{key + ":":<14}{value}' for key, value in sorted(keypoint_map.info.items())]
+    lines += [f'{key + ":":<13} {value}' for key, value in sorted(keypoint_map.info.items())]
     return '\n'.join(lines)
 
 
@@ -180,6 +181,11 @@ def localise_recording(
     recognition ranks first (every scan searched globally: it has no tracking), the fix the
     valid one with the most final inliers.
     """
+    built = keypoint_map.info.get('describe_samples', str(config.pipeline.describe_samples))
+    if built != str(config.pipeline.describe_samples):
+        raise MapError(f'the map was described with {built} samples per ball, this run with '
+                       f'{config.pipeline.describe_samples}: their descriptors do not match; '
+                       f'localise with --describe-samples {built}')  # fmt: skip
     pipeline = Pipeline(config.pipeline)
     localiser = Localiser(keypoint_map, config.localiser)
     positions = keypoint_map.poses()[:, :3, 3]

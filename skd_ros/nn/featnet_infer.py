@@ -30,6 +30,7 @@ def infer(
     dtype: torch.dtype | None = None,
     describe: bool = True,
     orientation: torch.Tensor | None = None,
+    num_samples: int | None = None,
 ) -> dict:
     """``net``'s eval-mode ``forward`` plus the centre saliency, in cache-sized blocks.
 
@@ -42,6 +43,7 @@ def infer(
     layers' matrix products in bf16 (4x fp32 on a CPU with AMX); each branch's first
     layer, the heads, the descriptor output and the gradient sums stay in the points'
     dtype. A known ``orientation`` (M,2) skips the detection branch (``attention`` NaN).
+    ``num_samples``: points per ball, the network's trained ``config.num_samples`` if None.
     """
     if net.training:
         raise RuntimeError('infer is eval-mode only; train with FeatNet.detect/describe')
@@ -54,7 +56,8 @@ def infer(
         out['center_grad'] = {layer: points.new_empty(m, 3) for layer in saliency_layers}
     if m == 0:
         return out
-    idx = ball_query(points[None], centers[None], net.config.radius, net.config.num_samples)[0]
+    samples = net.config.num_samples if num_samples is None else num_samples
+    idx = ball_query(points[None], centers[None], net.config.radius, samples)[0]
     weights = _EvalWeights(net, dtype or points.dtype)
     for s in range(0, m, EVAL_BLOCK_CENTERS):
         part = slice(s, s + EVAL_BLOCK_CENTERS)

@@ -114,6 +114,9 @@ PIPELINE_PARAMETERS = {
     'num_candidates': _pipeline(
         'num_candidates', 'candidate points scored per scan', (1, 10_000_000)
     ),
+    'describe_samples': _pipeline(
+        'describe_samples', 'points per 2 m ball of each output descriptor', (1, 4096)
+    ),
     'device': _pipeline('device', "torch device: 'cpu' or 'cuda'"),
     'precision': _pipeline(
         'precision',
