@@ -5,9 +5,10 @@ This is the one place where a scan enters and keypoints leave. Stages (``Pipelin
    sensor), grid-average on a ``voxel_size`` grid (3DFeat-Net's test preprocessing), then keep a
    seeded random subset of at most ``max_points``;
 2. detect: the configured detector chooses keypoints in the preprocessed cloud;
-3. describe: the shared 3DFeat-Net regresses the orientation at each keypoint and computes its
-   32-D descriptor there, whatever the detector, from ``describe_samples`` points of each 2 m
-   ball (detectors that run the network score with the samples it was trained with).
+3. describe: the shared 3DFeat-Net regresses the orientation at each keypoint from the points
+   of its 2 m ball it was trained with (64) and computes the 32-D descriptor there from
+   ``describe_samples`` of them, whatever the detector (detectors that run the network score
+   with the trained 64).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ class PipelineConfig:
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
     max_points: int = 32_768  # cap after voxelisation (a KITTI scan has ~32k voxels)
     num_candidates: int = 4096  # points scored by attention/saliency (SKD is trained at 4096)
-    describe_samples: int = 128  # points per 2 m ball of a descriptor (the network trained at 64)
+    describe_samples: int = 128  # points per 2 m ball per descriptor (orientation: the trained 64)
     device: str = 'cpu'
     precision: str = 'auto'  # detection branch: auto (bf16 where native), fp32, bf16
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
@@ -148,8 +149,9 @@ class Pipeline:
         self.model = FeatNet.load(weights, device=self.config.device)
         self.detector = make_detector(self.config.detector, self.config)
         self.descriptor_dim = self.model.config.descriptor_dim
-        # a detector's descriptors or orientations are reused only if sampled as ours would be
-        self._reuse_selection = self.config.describe_samples == self.model.config.num_samples
+        # a detector's descriptors are reused only if sampled as ours would be (orientations
+        # always: the detection branch takes the network's trained samples whatever we describe)
+        self._reuse_descriptors = self.config.describe_samples == self.model.config.num_samples
 
     def preprocess(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return the cloud the detector sees (M,3) float32 and each point's input row (M,)."""
@@ -196,11 +198,10 @@ class Pipeline:
         timings['detect'] = _ms_since(start)
 
         start = time.perf_counter()
-        if selection.descriptor is not None and self._reuse_selection:
+        if selection.descriptor is not None and self._reuse_descriptors:
             descriptor = selection.descriptor.float().cpu().numpy()
         else:
-            orientation = selection.orientation if self._reuse_selection else None
-            descriptor = self._describe(tensor, tensor[index], orientation)
+            descriptor = self._describe(tensor, tensor[index], selection.orientation)
         timings['describe'] = _ms_since(start)
         index = index.cpu().numpy()
         return Keypoints(

@@ -26,6 +26,24 @@ def test_infer_matches_forward_in_fp32():
     torch.testing.assert_close(detect_only['orientation'], ref['orientation'][0])
 
 
+@pytest.mark.parametrize('samples', [32, 128])
+def test_description_samples_leave_the_detection_branch_at_the_trained_count(samples):
+    """The detection branch takes the network's trained 64 samples whatever the description takes.
+
+    The first 64 points of a wider ball query are a 64-point query's.
+    """
+    model = _trained_like(FeatNet())
+    pts = _cloud(4000, seed=9, scale=4.0)[0]  # ~260 points in a 2 m ball: the counts differ
+    centers = pts[:200]
+    trained = infer(model, pts, centers)
+    other = infer(model, pts, centers, num_samples=samples)
+    torch.testing.assert_close(other['orientation'], trained['orientation'])
+    torch.testing.assert_close(other['attention'], trained['attention'])
+    assert (other['descriptor'] - trained['descriptor']).abs().max() > 1e-2
+    given = infer(model, pts, centers, num_samples=samples, orientation=trained['orientation'])
+    torch.testing.assert_close(given['descriptor'], other['descriptor'])
+
+
 def test_infer_in_bf16_stays_close_to_fp32():
     model = FeatNet.load(DEFAULT_WEIGHTS)
     pts = _cloud(3000, seed=8, scale=15.0)

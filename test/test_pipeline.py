@@ -178,7 +178,8 @@ def test_pipeline_tiny_or_empty_input_never_raises(untrained_weights, detector, 
 def test_describe_at_matches_run(untrained_weights, detector, describe_samples):
     """What detectors hand on (orientation, saliency pass) equals a fresh forward.
 
-    At a sample count other than the network's 64 the pipeline regresses both at that count.
+    At a sample count other than the network's 64 the descriptors are computed again from that
+    count, the orientation still from the network's 64.
     """
     pipeline = Pipeline(PipelineConfig(detector=detector, featnet_weights=untrained_weights,
                                        num_keypoints=20, num_candidates=600,

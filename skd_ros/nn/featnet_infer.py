@@ -43,7 +43,9 @@ def infer(
     layers' matrix products in bf16 (4x fp32 on a CPU with AMX); each branch's first
     layer, the heads, the descriptor output and the gradient sums stay in the points'
     dtype. A known ``orientation`` (M,2) skips the detection branch (``attention`` NaN).
-    ``num_samples``: points per ball, the network's trained ``config.num_samples`` if None.
+    ``num_samples``: points per ball of the description branch, the network's trained
+    ``config.num_samples`` if None; the detection branch always takes the trained count (the
+    first of the ball's points in the ball query's order, as a query of that count returns).
     """
     if net.training:
         raise RuntimeError('infer is eval-mode only; train with FeatNet.detect/describe')
@@ -56,7 +58,9 @@ def infer(
         out['center_grad'] = {layer: points.new_empty(m, 3) for layer in saliency_layers}
     if m == 0:
         return out
-    samples = net.config.num_samples if num_samples is None else num_samples
+    detect_samples = net.config.num_samples
+    describe_samples = detect_samples if num_samples is None else num_samples
+    samples = max(detect_samples, describe_samples)
     idx = ball_query(points[None], centers[None], net.config.radius, samples)[0]
     weights = _EvalWeights(net, dtype or points.dtype)
     for s in range(0, m, EVAL_BLOCK_CENTERS):
@@ -64,12 +68,14 @@ def infer(
         near = points.index_select(0, idx[part].reshape(-1)).reshape(*idx[part].shape, 3)
         offsets = (near - centers[part].unsqueeze(1)) / net.config.radius
         if orientation is None:
-            attention, frame = _detect_block(weights, offsets)
+            attention, frame = _detect_block(weights, offsets[:, :detect_samples])
         else:
             attention, frame = torch.full_like(offsets[:, 0, 0], torch.nan), orientation[part]
         out['attention'][part], out['orientation'][part] = attention, frame
         if describe:
-            descriptor, grads = _describe_block(weights, offsets, frame, saliency_layers)
+            descriptor, grads = _describe_block(
+                weights, offsets[:, :describe_samples], frame, saliency_layers
+            )
             out['descriptor'][part] = descriptor
             for layer, grad in grads.items():
                 out['center_grad'][layer][part] = grad / net.config.radius
