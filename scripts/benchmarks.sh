@@ -125,6 +125,13 @@ speed() {
   done
   OMP_WAIT_POLICY=PASSIVE "$BIN/python" scripts/bench_pipeline_run.py --threads 2 --runs 40 \
     >"$o/pipeline_t2_passive.json"
+  local i s  # the samples per descriptor, 128 (the default) against 64, alternated three times
+  for i in 1 2 3; do
+    for s in 128 64; do
+      OMP_WAIT_POLICY=PASSIVE "$BIN/python" scripts/bench_pipeline_run.py --threads 2 --runs 40 \
+        --describe-samples "$s" >"$o/pipeline_t2_passive_describe${s}_$i.json"
+    done
+  done
   kill "$vmstat"
   # [speed-2]
   "$BIN/skd_bench" --detectors skd_fast,iss --scaling none --repeats 5 \
@@ -147,6 +154,8 @@ nodes() {
   # [nodes-2]
   "$BIN/python" scripts/bench_detector_stream.py --seconds 60 --registration \
     --json "$o/stream_60s.json"
+  "$BIN/python" scripts/bench_detector_stream.py --seconds 60 --registration \
+    -p describe_samples:=64 --json "$o/stream_60s_describe64.json"
   # [nodes-3]
   "$BIN/python" scripts/bench_detector_stream.py --seconds 300 --registration \
     --fastdds-profile none --json "$o/stream_300s_default_dds.json"
