@@ -202,7 +202,7 @@ def test_describe_samples_change_the_descriptors_not_the_keypoints(untrained_wei
                 num_keypoints=20,
                 num_candidates=600,
                 describe_samples=samples,
-            )  # fmt: skip
+            )
         ).run(points)
         for samples in (64, 128)
     }
