@@ -1,6 +1,7 @@
 """3DFeat-Net model: shapes, folded batch norm, yaw invariance, gradients, weights files."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -227,6 +228,22 @@ def test_forward_shares_one_ball_query_with_the_same_result():
         desc = model.describe(pts, centers, det['orientation'])['descriptor']
     assert torch.equal(out['attention'], det['attention'])
     assert torch.equal(out['descriptor'], desc)
+
+
+def test_forward_describes_from_more_samples_and_detects_from_the_trained_count():
+    model = _trained_like(FeatNet())
+    pts = _cloud(3000, seed=7, scale=4.0)  # dense: balls of well over 128 points
+    centers = pts[:, 100:140]
+    with torch.no_grad():
+        out = model(pts, centers, describe_samples=128)
+        det = model.detect(pts, centers)
+        wide = FeatNet(replace(model.config, num_samples=128))
+        wide.load_state_dict(model.state_dict())
+        desc = wide.eval().describe(pts, centers, det['orientation'])['descriptor']
+        narrow = model(pts, centers)['descriptor']
+    assert torch.equal(out['orientation'], det['orientation'])
+    assert torch.allclose(out['descriptor'], desc, atol=1e-6)
+    assert not torch.allclose(out['descriptor'], narrow, atol=1e-3)
 
 
 def test_inference_dtype_names_and_validation():

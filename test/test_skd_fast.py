@@ -57,6 +57,21 @@ def test_shape_features_tell_ground_wall_and_pole_apart():
     assert ground < 0.05 and wall > 0.2 and pole.median() > 0.5
 
 
+def test_relative_counts_do_not_see_a_uniformly_denser_scan():
+    cloud = _scene(8000)
+    doubled = torch.cat([cloud, cloud])  # every count exactly twice
+    counts = [2 + 10 * s for s in range(3)]
+    relative = SkdFastNet(FastConfig(scales=(1.0, 2.0, 4.0), relative_count=True))
+    absolute = SkdFastNet(FastConfig(scales=(1.0, 2.0, 4.0)))
+    rel, rel2 = relative.features(cloud), relative.features(doubled)[: len(cloud)]
+    ab, ab2 = absolute.features(cloud), absolute.features(doubled)[: len(cloud)]
+    assert (ab2[:, counts] - ab[:, counts]).median() > 0.6  # log 2, less log1p's bend
+    assert (rel2[:, counts] - rel[:, counts]).abs().median() < 0.02
+    assert rel[:, counts].median(dim=0).values.abs().max() < 1e-6
+    others = [c for c in range(ab.shape[1]) if c not in counts]
+    torch.testing.assert_close(rel[:, others], ab[:, others])
+
+
 def test_feature_kernel_matches_the_torch_reference():
     # the CPU kernel accumulates in float64, torch in float32: the same features except where a
     # neighbourhood is a point or two (no spread: ratios of float noise), tolerated below

@@ -135,6 +135,10 @@ def test_config_validation():
         PairConfig(sim_fraction=1.5)
     with pytest.raises(TrainError, match='sim_sources'):
         FeatNetTrainConfig(sim_sources='mars')
+    with pytest.raises(TrainError, match='describe_samples'):
+        FeatNetTrainConfig(describe_samples=32)
+    with pytest.raises(TrainError, match='positive_jitter_m'):
+        FeatNetTrainConfig(positive_jitter_m=-0.1)
 
 
 def test_frozen_batch_norm_keeps_its_statistics_while_the_weights_learn():
@@ -257,6 +261,9 @@ def test_each_option_is_a_config_field_read_back_into_the_config():
         FeatNetTrainConfig(), parser.parse_args(['--num-samples', '128']), train.FEATNET
     )
     assert got.model == replace(FeatNetConfig(), num_samples=128)
+    argv = ['--describe-samples', '128', '--positive-jitter-m', '0.2']
+    got = train.parsed(FeatNetTrainConfig(), parser.parse_args(argv), train.FEATNET)
+    assert (got.describe_samples, got.positive_jitter_m, got.model) == (128, 0.2, FeatNetConfig())
     fast = FastTrainConfig()
     parser = argparse.ArgumentParser()
     train.add_options(parser, fast, train.FAST, train.MODEL_HELPS)

@@ -241,8 +241,11 @@ class FeatNet(nn.Module):
         """
         return self._detect(points, centers, self._ball(points, centers))
 
-    def _ball(self, points: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
-        return ball_query(points, centers, self.config.radius, self.config.num_samples)
+    def _ball(
+        self, points: torch.Tensor, centers: torch.Tensor, samples: int | None = None
+    ) -> torch.Tensor:
+        count = self.config.num_samples if samples is None else samples
+        return ball_query(points, centers, self.config.radius, count)
 
     def _detect(self, points: torch.Tensor, centers: torch.Tensor, idx: torch.Tensor) -> dict:
         step = self.config.chunk_centers
@@ -307,13 +310,19 @@ class FeatNet(nn.Module):
             out['activations'] = acts
         return out
 
-    def forward(self, points: torch.Tensor, centers: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(
+        self, points: torch.Tensor, centers: torch.Tensor, describe_samples: int | None = None
+    ) -> dict[str, torch.Tensor]:
         """Detect at ``centers``, then describe there with the regressed orientation.
 
         Same result as ``detect`` then ``describe``, with one ball query shared by both.
+        ``describe_samples``: points per ball of the description only (``infer``'s
+        ``num_samples``); the detection takes the first ``config.num_samples`` of them, exactly
+        a query of that many.
         """
-        idx = self._ball(points, centers)
-        det = self._detect(points, centers, idx)
+        samples = self.config.num_samples
+        idx = self._ball(points, centers, max(samples, describe_samples or samples))
+        det = self._detect(points, centers, idx[..., :samples])
         desc = self._describe(points, centers, idx, det['orientation'], False)
         return {**det, 'descriptor': desc['descriptor']}
 

@@ -37,10 +37,15 @@ _KEY_BASE = 1 << 20  # cells per axis in a key (+-5e5 cells: 250 km at 0.5 m)
 
 @dataclass(frozen=True)
 class FastConfig:
-    """Grid edges (m) of the shape features and the MLP's width."""
+    """Grid edges (m) of the shape features, the MLP's width, how point counts enter.
+
+    ``relative_count``: each scale's log point count less its median over the scan, so that a
+    uniformly thinner scan gives the same features (files without the field: absolute counts).
+    """
 
     scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     hidden: int = 64
+    relative_count: bool = False
 
     def __post_init__(self) -> None:
         if not self.scales or min(self.scales) <= 0 or self.hidden < 1:
@@ -234,9 +239,21 @@ class SkdFastNet(nn.Module):
             x = ONEDNN_LINEAR(x, layer.weight, layer.bias, 'relu', [], '')
         return last(x).squeeze(-1)
 
+    def features(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Return the MLP's input (M, F) at the points ``rows`` of ``cloud`` (N,3) (None: all).
+
+        ``shape_features``; with ``relative_count`` each count column less its median over
+        ``rows`` (every point at inference, a random sample of them in training).
+        """
+        features = shape_features(cloud, self.config.scales, rows)
+        if self.config.relative_count and len(features):
+            counts = [2 + SCALE_FEATURES * s for s in range(len(self.config.scales))]
+            features[:, counts] -= features[:, counts].median(dim=0).values
+        return features
+
     def score(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """Logits (M,) of the points ``rows`` of ``cloud`` (N,3) (None: every point)."""
-        return self(shape_features(cloud, self.config.scales, rows))
+        return self(self.features(cloud, rows))
 
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, skd_sha256: str, featnet_sha256: str, **metadata) -> None:

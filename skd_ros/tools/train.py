@@ -137,13 +137,14 @@ MODEL_HELPS = {
     'model.num_samples': "points sampled from each 2 m ball (3DFeat-Net's 64)",
     'student.scales': 'feature scales, m',
     'student.hidden': 'MLP width',
+    'student.relative_count': "log point counts less the scan's median (density-invariant)",
 }
 
 FEATNET = ('data_root', 'out', 'seed', 'device', 'threads', 'batch_size', 'lr', 'stage1_steps',
            'max_steps', 'max_minutes', 'checkpoint_minutes', 'val_every', 'val_triplets',
            'margin', 'corr_weight', 'orient_weight', *PAIR_SIZES, 'pair.sim_fraction',
            'sim_sources', 'init_weights', 'pair_cache', 'precision', 'freeze_bn',
-           'model.num_samples')  # fmt: skip
+           'model.num_samples', 'describe_samples', 'positive_jitter_m')  # fmt: skip
 
 
 def _add_featnet(sub: argparse._SubParsersAction) -> None:
@@ -196,7 +197,8 @@ def _run_skd(args: argparse.Namespace) -> None:
 
 FAST = (*(f'data.pairs.{name}' for name in SKD_DATA if name != 'cache'), 'data.cache', 'seed',
         'threads', 'max_minutes', 'data.skd_weights', 'out', 'lr', 'batch', 'label_weight',
-        'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden')  # fmt: skip
+        'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden',
+        'student.relative_count')  # fmt: skip
 
 
 def _add_fast(sub: argparse._SubParsersAction) -> None:

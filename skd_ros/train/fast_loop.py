@@ -30,7 +30,7 @@ import torch.nn.functional as F  # noqa: N812
 
 from skd_ros.jsonl import open_appending
 from skd_ros.nn.ops import voxel_downsample, voxel_keys
-from skd_ros.nn.skd_fast_net import FastConfig, SkdFastNet, shape_features
+from skd_ros.nn.skd_fast_net import FastConfig, SkdFastNet
 from skd_ros.nn.skd_net import file_sha256
 from skd_ros.train.fast_data import FastDataConfig, fast_cache_dir
 from skd_ros.train.keep_best import LoopLimits, run_keep_best, validation_scores
@@ -88,7 +88,7 @@ def add_features(net: SkdFastNet, pairs: list[dict]) -> None:
     """
     clouds = {id(pair[side]): pair[side] for pair in pairs for side in ('target', 'source')}
     for cloud in clouds.values():
-        cloud['features'] = shape_features(cloud['cloud'], net.config.scales, cloud['candidates'])
+        cloud['features'] = net.features(cloud['cloud'], cloud['candidates'])
 
 
 THIN_SHARE = (0.3, 0.7)  # the share of its points a thinned copy keeps
@@ -135,7 +135,7 @@ def sparse_copies(net: SkdFastNet, pairs: list[dict], copies: int, seed: int) ->
             else:
                 copy = sparser_copy(points, candidates, rng, share=rng.uniform(*THIN_SHARE))
             sparse, rows = (torch.from_numpy(a) for a in copy)
-            features[key].append(shape_features(sparse, net.config.scales, rows))
+            features[key].append(net.features(sparse, rows))
     sides = [id(pair[side]) for pair in pairs for side in ('target', 'source')]
     return torch.cat([features[key][c] for c in range(copies) for key in sides])
 

@@ -111,6 +111,20 @@ class FeatNetTrainConfig:
             'shift still learn): fine-tunes stay comparable step to step'
         },
     )
+    describe_samples: int = field(
+        default=0,
+        metadata={
+            'help': "points per ball of the description only (the pipeline's describe_samples; "
+            "0: the network's num_samples); the detection takes the first num_samples"
+        },
+    )
+    positive_jitter_m: float = field(
+        default=0.0,
+        metadata={
+            'help': "sigma, m, of noise on the positive's keypoints (per axis): descriptors "
+            'that match keypoints detected independently, not at exact correspondences'
+        },
+    )
     precision: str = field(
         default='auto',
         metadata={
@@ -140,6 +154,13 @@ class FeatNetTrainConfig:
             )
         if self.freeze_bn and not self.init_weights:
             raise TrainError('freeze_bn keeps the running statistics of --init-weights: name them')
+        if self.describe_samples and self.describe_samples < self.model.num_samples:
+            raise TrainError(
+                f'describe_samples must be 0 or >= model.num_samples ({self.model.num_samples}),'
+                f' got {self.describe_samples}'
+            )
+        if not 0.0 <= self.positive_jitter_m <= 1.0:
+            raise TrainError(f'positive_jitter_m must be in [0, 1], got {self.positive_jitter_m}')
         if self.precision not in PRECISIONS:
             raise TrainError(f'precision must be one of {PRECISIONS}, got {self.precision!r}')
 
@@ -155,12 +176,14 @@ class TripletObjective(nn.Module):
         """-> descriptors, attention (None in stage 1), orientation (None in stage 1)."""
         if not stage2:
             return self.net.describe(support, centers, None)['descriptor'], None, None
-        out = self.net(support, centers)  # one ball query for both branches
+        out = self.net(support, centers, self.cfg.describe_samples or None)  # one ball query
         return out['descriptor'], out['attention'], out['orientation']
 
     def forward(self, b: dict[str, torch.Tensor], stage2: bool) -> dict[str, torch.Tensor]:
         """Loss terms of one batch of triplets (stage 2: with attention and orientation)."""
         warped = b['anchor_centers'] @ b['R'].transpose(1, 2) + b['t'].unsqueeze(1)
+        if self.cfg.positive_jitter_m > 0:
+            warped = warped + self.cfg.positive_jitter_m * torch.randn_like(warped)
         anchor, attention, orient_a = self._run(b['anchor_support'], b['anchor_centers'], stage2)
         positive, _, orient_p = self._run(b['positive_support'], warped, stage2)
         negative, _, _ = self._run(b['negative_support'], b['negative_centers'], stage2)
@@ -186,13 +209,18 @@ def freeze_batch_norm(net: nn.Module) -> None:
 
 @torch.no_grad()
 def match_accuracy(
-    net: FeatNet, batch: dict[str, torch.Tensor], device: str, orient: bool = True
+    net: FeatNet,
+    batch: dict[str, torch.Tensor],
+    device: str,
+    orient: bool = True,
+    describe_samples: int | None = None,
 ) -> float:
     """Held-out matching score at 1 m of FPS keypoints on held-out triplets.
 
     Anchor keypoints count when a positive keypoint (independent FPS) lies within 0.75 m of
     their true position; the score is the fraction whose nearest descriptor is < 1 m from it.
-    ``orient``: rotate neighbourhoods by the regressed orientation (stage 2).
+    ``orient``: rotate neighbourhoods by the regressed orientation (stage 2);
+    ``describe_samples``: as ``FeatNet.forward``'s.
     """
     net.eval()
     hits, total = 0, 0
@@ -205,8 +233,8 @@ def match_accuracy(
             batch['positive_support'][i : i + 1].to(device),
             batch['positive_centers'][i : i + 1],
         )
-        fa = _describe(net, a_s, a_c.to(device), orient)[0]
-        fp = _describe(net, p_s, p_c.to(device), orient)[0]
+        fa = _describe(net, a_s, a_c.to(device), orient, describe_samples)[0]
+        fp = _describe(net, p_s, p_c.to(device), orient, describe_samples)[0]
         true = a_c[0] @ batch['R'][i].T + batch['t'][i]
         has = torch.cdist(true, p_c[0]).amin(dim=1) < 0.75
         match = p_c[0][torch.cdist(fa, fp).argmin(dim=1).cpu()]
@@ -215,9 +243,10 @@ def match_accuracy(
     return hits / max(total, 1)
 
 
-def _describe(net: FeatNet, support, centers, orient: bool) -> torch.Tensor:
-    orientation = net.detect(support, centers)['orientation'] if orient else None
-    return net.describe(support, centers, orientation)['descriptor']
+def _describe(net: FeatNet, support, centers, orient: bool, describe_samples) -> torch.Tensor:
+    if orient:
+        return net(support, centers, describe_samples)['descriptor']
+    return net.describe(support, centers, None)['descriptor']
 
 
 def _reset_detector(net: FeatNet) -> None:
@@ -379,10 +408,11 @@ def train_featnet(
             row.update(step=step, stage=2 if stage2 else 1, seconds=round(elapsed, 1))
             bar.set_postfix(loss=row['loss'], stage=row['stage'])
             if step % cfg.val_every == 0 or stop.item() or step == cfg.max_steps:
-                row['val_match_1m'] = round(match_accuracy(net, val, device, stage2), 4)
+                samples = cfg.describe_samples or None
+                row['val_match_1m'] = round(match_accuracy(net, val, device, stage2, samples), 4)
                 if sim_val is not None:
                     row['val_sim_match_1m'] = round(
-                        match_accuracy(net, sim_val, device, stage2), 4
+                        match_accuracy(net, sim_val, device, stage2, samples), 4
                     )
                 score = row['val_match_1m'] + row.get('val_sim_match_1m', 0.0)
                 if score > best_val:
