@@ -19,7 +19,8 @@ skd_detector:
     describe_samples: 128       # points per 2 m ball of each descriptor (trained at 64)
     device: cpu                 # cpu | cuda | cuda:N
     precision: auto             # auto: bf16 where native (AMX, AVX-512 BF16, CUDA) | fp32 | bf16
-    featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt
+    featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt (detectors)
+    descriptor_weights: ''      # the output descriptors' 3DFeat-Net; empty: featnet_weights
     skd_weights: ''             # empty: the shipped skd_ros/weights/skd.pt (skd, skd_nms)
     skd_fast_weights: ''        # empty: the shipped skd_ros/weights/skd_fast.pt (skd_fast)
     seed: 0

@@ -439,7 +439,17 @@ def format_table(results: dict) -> str:
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the pipeline options every evaluation command line shares (see ``pipeline_from``)."""
     parser.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
-    parser.add_argument('--weights', default=None, help='3DFeat-Net weights (default: shipped)')
+    parser.add_argument(
+        '--weights',
+        default=None,
+        help="3DFeat-Net weights the detectors score with, and the descriptors' unless "
+        '--descriptor-weights (default: shipped)',
+    )
+    parser.add_argument(
+        '--descriptor-weights',
+        default=None,
+        help="3DFeat-Net weights of the output descriptors (default: the detectors')",
+    )
     parser.add_argument('--skd-weights', default=None, help='SKD weights (default: shipped)')
     parser.add_argument(
         '--skd-fast-weights', default=None, help='skd_fast student weights (default: shipped)'
@@ -475,6 +485,7 @@ def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
     return PipelineConfig(
         device=args.device,
         featnet_weights=args.weights,
+        descriptor_weights=args.descriptor_weights,
         skd_weights=args.skd_weights,
         skd_fast_weights=args.skd_fast_weights,
         num_candidates=args.num_candidates,

@@ -5,10 +5,12 @@ This is the one place where a scan enters and keypoints leave. Stages (``Pipelin
    sensor), grid-average on a ``voxel_size`` grid (3DFeat-Net's test preprocessing), then keep a
    seeded random subset of at most ``max_points``;
 2. detect: the configured detector chooses keypoints in the preprocessed cloud;
-3. describe: the shared 3DFeat-Net regresses the orientation at each keypoint from the points
+3. describe: the descriptor network (a 3DFeat-Net: ``descriptor_weights``, by default the
+   detectors' ``featnet_weights``) regresses the orientation at each keypoint from the points
    of its 2 m ball it was trained with (64) and computes the 32-D descriptor there from
-   ``describe_samples`` of them, whatever the detector (detectors that run the network score
-   with the trained 64).
+   ``describe_samples`` of them, whatever the detector. Detectors that score with a 3DFeat-Net
+   (``skd``'s saliency, ``featnet``'s attention) keep ``featnet_weights``, the network they were
+   trained for: another descriptor network needs no detector retrained.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from skd_ros.nn.featnet import DEFAULT_WEIGHTS, PRECISIONS, FeatNet
 from skd_ros.nn.featnet_infer import infer
 from skd_ros.nn.ops import crop, voxel_downsample
 
-WEIGHTS_FIELDS = ('featnet_weights', 'skd_weights', 'skd_fast_weights')  # None: shipped
+WEIGHTS_FIELDS = ('featnet_weights', 'descriptor_weights', 'skd_weights', 'skd_fast_weights')
 
 
 class ConfigError(ValueError):
@@ -52,6 +54,7 @@ class PipelineConfig:
     device: str = 'cpu'
     precision: str = 'auto'  # detection branch: auto (bf16 where native), fp32, bf16
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
+    descriptor_weights: str | None = None  # the output descriptors' network; None: featnet's
     skd_weights: str | None = None  # None: the shipped skd_ros/weights/skd.pt (skd detectors)
     skd_fast_weights: str | None = None  # None: the shipped skd_ros/weights/skd_fast.pt
     seed: int = 0
@@ -140,18 +143,27 @@ class Keypoints:
 
 
 class Pipeline:
-    """Load the 3DFeat-Net once, then turn point clouds into keypoints with descriptors."""
+    """Load the networks once, then turn point clouds into keypoints with descriptors."""
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = (config or PipelineConfig()).validate()
         keep_freed_memory()  # a scan's temporaries reuse the last scan's memory
-        weights = self.config.featnet_weights or DEFAULT_WEIGHTS
+        weights = Path(self.config.featnet_weights or DEFAULT_WEIGHTS)
         self.model = FeatNet.load(weights, device=self.config.device)
         self.detector = make_detector(self.config.detector, self.config)
-        self.descriptor_dim = self.model.config.descriptor_dim
-        # a detector's descriptors are reused only if sampled as ours would be (orientations
-        # always: the detection branch takes the network's trained samples whatever we describe)
-        self._reuse_descriptors = self.config.describe_samples == self.model.config.num_samples
+        self.describer = self.model
+        describer = Path(self.config.descriptor_weights or weights)
+        if describer.resolve() != weights.resolve():
+            self.describer = FeatNet.load(describer, device=self.config.device)
+        self.descriptor_weights = describer  # the file whose network describes
+        self.descriptor_dim = self.describer.config.descriptor_dim
+        # a detector's orientations are reused when its network describes (the detection branch
+        # takes the trained samples whatever we describe), its descriptors only if also sampled
+        # as ours would be
+        self._reuse_orientations = self.describer is self.model
+        self._reuse_descriptors = self._reuse_orientations and (
+            self.config.describe_samples == self.model.config.num_samples
+        )
 
     def preprocess(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return the cloud the detector sees (M,3) float32 and each point's input row (M,)."""
@@ -201,7 +213,8 @@ class Pipeline:
         if selection.descriptor is not None and self._reuse_descriptors:
             descriptor = selection.descriptor.float().cpu().numpy()
         else:
-            descriptor = self._describe(tensor, tensor[index], selection.orientation)
+            orientation = selection.orientation if self._reuse_orientations else None
+            descriptor = self._describe(tensor, tensor[index], orientation)
         timings['describe'] = _ms_since(start)
         index = index.cpu().numpy()
         return Keypoints(
@@ -231,7 +244,7 @@ class Pipeline:
             return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
         with torch.inference_mode():
             out = infer(
-                self.model,
+                self.describer,
                 cloud,
                 centers,
                 dtype=self.detector.dtype,

@@ -211,6 +211,27 @@ def test_describe_samples_change_the_descriptors_not_the_keypoints(untrained_wei
     assert np.abs(runs[64].descriptor - runs[128].descriptor).max() > 0.01  # rounding: 1e-6
 
 
+@pytest.mark.parametrize('detector', ['random', 'featnet', 'skd'])
+def test_descriptor_weights_describe_while_the_detectors_keep_their_network(
+    untrained_weights, tmp_path, detector
+):
+    """``descriptor_weights`` changes every descriptor and no keypoint or score."""
+    torch.manual_seed(1)
+    other = str(tmp_path / 'describer.pt')
+    FeatNet().eval().save(other)
+    points = _scene(20_000)
+    common = {'featnet_weights': untrained_weights, 'num_keypoints': 20, 'num_candidates': 600}
+    base = Pipeline(PipelineConfig(detector=detector, **common))
+    mixed = Pipeline(PipelineConfig(detector=detector, descriptor_weights=other, **common))
+    assert base.describer is base.model and mixed.describer is not mixed.model
+    before, after = base.run(points), mixed.run(points)
+    np.testing.assert_array_equal(before.index, after.index)
+    np.testing.assert_array_equal(before.score, after.score)
+    alone = Pipeline(PipelineConfig(detector='random', featnet_weights=other))
+    np.testing.assert_allclose(alone.describe_at(points, after.xyz), after.descriptor, atol=1e-5)
+    assert np.abs(before.descriptor - after.descriptor).max() > 0.01
+
+
 # -- real data, shipped weights -------------------------------------------------------------
 
 

@@ -123,7 +123,13 @@ PIPELINE_PARAMETERS = {
         "3DFeat-Net inference precision: 'auto' (bf16 where the hardware has it), 'fp32', 'bf16'",
     ),
     'featnet_weights': _pipeline(
-        'featnet_weights', '3DFeat-Net weights file; empty: the shipped weights'
+        'featnet_weights',
+        '3DFeat-Net weights file the detectors score with (and describe, unless '
+        'descriptor_weights); empty: the shipped weights',
+    ),
+    'descriptor_weights': _pipeline(
+        'descriptor_weights',
+        '3DFeat-Net weights file of the output descriptors; empty: as featnet_weights',
     ),
     'skd_weights': _pipeline(
         'skd_weights', 'SKD weights file (skd detectors); empty: the shipped weights'
