@@ -115,13 +115,14 @@ def paced(pipeline: Pipeline, points: np.ndarray, seconds: float, rate: float) -
 
 def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, float]:
     """Median ms of each step of an skd_fast scan, each run alone ``runs`` times."""
-    detector, model, k = pipeline.detector, pipeline.model, pipeline.config.num_keypoints
+    detector, model, k = pipeline.detector, pipeline.describer, pipeline.config.num_keypoints
     cloud = torch.from_numpy(pipeline.preprocess(points)[0])
     features = shape_features(cloud, detector.net.config.scales)
     with torch.no_grad():
         prob = torch.sigmoid(detector.net(features))
     centers = cloud[grid_nms(cloud, prob, pipeline.config.nms_cell)[:k]]
     samples = pipeline.config.describe_samples
+    queried = max(model.config.num_samples, samples)  # as infer: detection's count at least
     with torch.inference_mode():
         steps = {
             'crop + voxel grid': lambda: pipeline.preprocess(points),
@@ -129,7 +130,7 @@ def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, fl
             'student MLP': lambda: detector.net(features),
             'grid NMS': lambda: grid_nms(cloud, prob, pipeline.config.nms_cell),
             'ball query': lambda: ball_query(
-                cloud[None], centers[None], model.config.radius, samples
+                cloud[None], centers[None], model.config.radius, queried
             ),
             '3DFeat-Net': lambda: infer(
                 model, cloud, centers, dtype=detector.dtype, num_samples=samples
