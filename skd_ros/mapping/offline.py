@@ -194,10 +194,11 @@ def localise_recording(
                        f'{config.pipeline.describe_samples}: their descriptors do not match; '
                        f'localise with --describe-samples {built}')  # fmt: skip
     pipeline = Pipeline(config.pipeline)
-    built = keypoint_map.info.get('descriptor', descriptor_id(pipeline))
-    if built != descriptor_id(pipeline):
+    ours = descriptor_id(pipeline)  # a hash of the weights file: once
+    built = keypoint_map.info.get('descriptor', ours)
+    if built != ours:
         raise MapError(f'the map was described by the network {built} (sha256 prefix), this run '
-                       f'by {descriptor_id(pipeline)} ({pipeline.descriptor_weights}): their '
+                       f'by {ours} ({pipeline.descriptor_weights}): their '
                        'descriptors do not match; localise with --descriptor-weights naming '
                        "the map's network")  # fmt: skip
     localiser = Localiser(keypoint_map, config.localiser)
