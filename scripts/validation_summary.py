@@ -1,0 +1,79 @@
+"""Summarise a ``scripts/validation_check.sh`` folder: one table row per part, then per set.
+
+    python scripts/validation_summary.py OUT [OUT ...]
+
+Wide and close: registered pairs and the mean over sets of MS@1m (each set weighs the same),
+from each set's latest ``skd_replay`` run (its one detector at its one K); the walk: loops,
+wrong loops, loop recall, ATE of the odometry alone and with the loops.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def replay_row(run: Path) -> tuple[int, int, float]:
+    """Return (registered, pairs, MS@1m) of an ``skd_replay`` run (its one detector, one K)."""
+    detectors = json.loads((run / 'latest' / 'results.json').read_text())['detectors']
+    (by_k,) = detectors.values()
+    (row,) = by_k.values()
+    registration = row['registration']
+    return registration['successes'], registration['pairs'], row['matching_score_1m']
+
+
+def split_rows(folder: Path) -> dict[str, tuple[int, int, float]]:
+    """Return each set's ``replay_row`` of a split's folder, by set name."""
+    return {d.name: replay_row(d) for d in sorted(folder.iterdir()) if d.is_dir()}
+
+
+def total(rows: dict[str, tuple[int, int, float]]) -> str:
+    """Return 'registered of pairs, mean MS@1m' (each set and seed weighing the same)."""
+    ok, pairs = sum(r[0] for r in rows.values()), sum(r[1] for r in rows.values())
+    return f'{ok} of {pairs}, {sum(r[2] for r in rows.values()) / len(rows):.4f}'
+
+
+def per_set(rows: dict[str, tuple[int, int, float]]) -> str:
+    """Return 'name registered/MS@1m' per set."""
+    return ' '.join(f'{name[:10]}:{r[0]}/{r[2]:.3f}' for name, r in rows.items())
+
+
+def walk_summary(folder: Path) -> str:
+    """Return loops, wrong, recall and ATE alone / with loops of an ``skd_odometry_eval`` run."""
+    methods = json.loads((folder / 'latest' / 'results.json').read_text())['methods']
+    looped = next(m for m in methods.values() if 'loop_closure' in m)
+    alone = next(m for m in methods.values() if 'loop_closure' not in m)
+    loops = looped['loop_closure']
+    return (
+        f'{loops["loops"]} loops ({loops["wrong"]} wrong), recall {loops["recall"]:.3f}; '
+        f'ATE {alone["errors"]["ate_m"]:.3f} m alone, {looped["errors"]["ate_m"]:.3f} m '
+        'with the loops'
+    )
+
+
+def main(argv: list[str]) -> int:
+    """Print the table of the folders ``argv``; 2 without any."""
+    if not argv:
+        print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
+        return 2
+    print('| run | part | registered, mean MS@1m / the walk | per set |')
+    print('|---|---|---|---|')
+    for out in map(Path, argv):
+        seeds = []
+        for part in sorted(p for p in out.iterdir() if p.name.startswith(('wide', 'close'))):
+            rows = split_rows(part)
+            print(f'| {out} | {part.name} | {total(rows)} | {per_set(rows)} |')
+            seeds += [rows] if part.name.startswith('wide_s') else []
+        if len(seeds) > 1:
+            pooled = {
+                f'{k}:{name}': row for k, rows in enumerate(seeds) for name, row in rows.items()
+            }
+            print(f'| {out} | wide, {len(seeds)} seeds | {total(pooled)} | |')
+        if (out / 'walk').is_dir():
+            print(f'| {out} | walk | {walk_summary(out / "walk")} | |')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main(sys.argv[1:]))
