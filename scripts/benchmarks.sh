@@ -5,7 +5,7 @@
 #
 # Each function runs its table's commands as the document prints them (the `# [id]` comments
 # are the table's cmd ids). Run from anywhere; ../shared/data must lie beside the project and
-# the venv must exist (make venv). Rough durations on a 2-core CPU: close 15 min, wide 10 min,
+# the venv must exist (make venv). Rough durations on a 2-core CPU: close 15 min, wide 25 min,
 # speed 2 min, nodes 25 min, odometry 1.5 h, map 1.5 h, adapt 4 h, reliability 1.5 h, sim
 # 5 min. Time the speed and node tables on a quiet machine.
 set -euo pipefail
@@ -90,6 +90,17 @@ wide() {
   "$BIN/skd_replay" "$KW" --pairs "$KW/pairs_refined.txt" --random-yaw \
     --detectors skd_fast,skd,featnet,random --reference skd_fast+fpfh,kiss-matcher \
     --num-keypoints 512 --no-progress --out "$o/baselines/kitti00_wide"
+  # [wide-3s] the same at seeds 1 and 2 (on wide-3's sets)
+  local s
+  for s in 1 2; do
+    mkdir -p "$o/baselines_s$s"
+    ln -sfn ../baselines/sets "$o/baselines_s$s/sets"
+    bash scripts/wide_validation.sh "$o/baselines_s$s" --detectors skd_fast,skd,featnet,random \
+      --reference skd_fast+fpfh,kiss-matcher --seed "$s" | tee "$o/baselines_s${s}_table.md"
+    "$BIN/skd_replay" "$KW" --pairs "$KW/pairs_refined.txt" --random-yaw \
+      --detectors skd_fast,skd,featnet,random --reference skd_fast+fpfh,kiss-matcher \
+      --num-keypoints 512 --no-progress --seed "$s" --out "$o/baselines_s$s/kitti00_wide"
+  done
   # [wide-3b]
   bash scripts/wide_validation.sh "$o/fpfh" --detectors skd_fast,skd_fast+fpfh --reference none \
     | tee "$o/fpfh_table.md"
