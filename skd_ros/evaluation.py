@@ -473,6 +473,13 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         help='skd_fast: at most one keypoint per grid cell of this size, metres (0: off)',
     )
     parser.add_argument(
+        '--min-vertical-share',
+        type=float,
+        default=PipelineConfig.min_vertical_share,
+        help='skd_fast: points whose 1 m neighbourhood spreads less than this share '
+        'vertically come last (0: off)',
+    )
+    parser.add_argument(
         '--precision',
         default=PipelineConfig.precision,
         choices=PRECISIONS,
@@ -491,6 +498,7 @@ def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
         num_candidates=args.num_candidates,
         describe_samples=args.describe_samples,
         nms_cell=args.nms_cell,
+        min_vertical_share=args.min_vertical_share,
         precision=args.precision,
         **fields,
     )

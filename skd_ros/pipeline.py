@@ -45,6 +45,8 @@ class PipelineConfig:
     score_threshold: float = 0.0  # absolute floor on the detector score
     nms_radius: float = 0.5  # m; 0 disables NMS (detectors that use it)
     nms_cell: float = 0.5  # m; skd_fast keeps the best point per grid cell of this size; 0: off
+    # skd_fast: points whose 1 m neighbourhood is flatter than this vertical share come last
+    min_vertical_share: float = 0.0
     voxel_size: float = 0.2  # m; 0 disables the voxel grid
     min_range: float = 0.0  # m
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
@@ -74,6 +76,7 @@ class PipelineConfig:
             'score_threshold',
             'nms_radius',
             'nms_cell',
+            'min_vertical_share',
             'voxel_size',
             'min_range',
             'max_range',
@@ -83,6 +86,8 @@ class PipelineConfig:
                 _fail(name, value, 'a number')
             if name != 'score_threshold' and not 0 <= value < float('inf'):
                 _fail(name, value, 'a finite number >= 0')
+        if self.min_vertical_share > 1:
+            _fail('min_vertical_share', self.min_vertical_share, 'a number in [0, 1]')
         if not self.max_range > self.min_range:
             _fail('max_range', self.max_range, f'> min_range ({self.min_range})')
         if self.device != 'cpu' and not self.device.startswith('cuda'):

@@ -16,13 +16,14 @@ from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet, WeightsError
 from skd_ros.nn.ops import grid_nms, voxel_downsample
 from skd_ros.nn.skd_fast_net import (
     DEFAULT_FAST_WEIGHTS,
+    VERTICAL_SHARE,
     FastConfig,
     SkdFastNet,
     _symmetric_eigenvalues,
     shape_features,
 )
 from skd_ros.nn.skd_net import DEFAULT_SKD_WEIGHTS, file_sha256
-from skd_ros.pipeline import Pipeline, PipelineConfig
+from skd_ros.pipeline import ConfigError, Pipeline, PipelineConfig
 
 
 def _scene(n: int = 4000, seed: int = 0) -> torch.Tensor:
@@ -168,6 +169,19 @@ def test_nms_cell_spreads_the_keypoints_one_per_cell():
     assert len(np.unique(cells, axis=0)) == 64  # one keypoint per 1 m cell
     piled_cells = np.floor(piled.run(cloud, num_keypoints=64).xyz / 1.0)
     assert len(np.unique(piled_cells, axis=0)) < 64  # without it they share cells
+
+
+def test_min_vertical_share_puts_flat_neighbourhoods_last():
+    """Off, the student takes open ground; on, only points with vertical structure near them."""
+    cloud = _scene(n=6000, seed=3)
+    share = shape_features(cloud, SkdFastNet.load().config.scales)[:, VERTICAL_SHARE].numpy()
+    common = {'detector': 'skd_fast', 'voxel_size': 0.0, 'nms_cell': 0.5}
+    plain = Pipeline(PipelineConfig(**common)).run(cloud.numpy(), num_keypoints=64)
+    upright = Pipeline(PipelineConfig(min_vertical_share=0.15, **common)).run(cloud.numpy(), 64)
+    assert (share[plain.index] < 0.15).sum() >= 5  # flat ground, far from the wall and the pole
+    assert len(upright) == 64 and share[upright.index].min() >= 0.15
+    with pytest.raises(ConfigError, match='min_vertical_share'):
+        PipelineConfig(min_vertical_share=1.5).validate()
 
 
 def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):

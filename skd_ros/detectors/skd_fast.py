@@ -10,7 +10,11 @@ grid keeps the K from piling up where the student scores high (near the sensor, 
 structure), which a scan taken far away shares least. The
 student runs in fp32 whatever the pipeline's ``precision`` (which applies to the 3DFeat-Net): in
 bf16 its logits keep 8 bits, ~2000 distinct scores per scan, and the top K would be chosen by
-tie order; fp32 costs ~3 ms a scan more and gives the same keypoints on every CPU.
+tie order; fp32 costs ~3 ms a scan more and gives the same keypoints on every CPU. With
+``min_vertical_share`` > 0, points whose neighbourhood at the student's first scale (1 m in
+the shipped weights) spreads less than that share vertically (a floor, a ceiling, the ground:
+nothing there fixes the yaw) rank after every other point; the share is a column of the
+student's features, so it costs nothing.
 """
 
 from __future__ import annotations
@@ -23,11 +27,14 @@ import torch
 from skd_ros.detectors.base import Detector, Selection, empty_selection
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nn.ops import grid_nms
-from skd_ros.nn.skd_fast_net import DEFAULT_FAST_WEIGHTS, SkdFastNet
+from skd_ros.nn.skd_fast_net import DEFAULT_FAST_WEIGHTS, VERTICAL_SHARE, SkdFastNet
 
 if TYPE_CHECKING:
     from skd_ros.nn.featnet import FeatNet
     from skd_ros.pipeline import PipelineConfig
+
+
+_LAST = 20.0  # logits taken from a flat neighbourhood's: below every other point's
 
 
 class SkdFastDetector(Detector):
@@ -49,7 +56,12 @@ class SkdFastDetector(Detector):
         if n == 0 or k <= 0:
             return empty_selection(cloud.device)
         with torch.no_grad():
-            prob = torch.sigmoid(self.net.score(cloud))
+            features = self.net.features(cloud)
+            logit = self.net(features)
+            if self.config.min_vertical_share > 0:
+                flat = features[:, VERTICAL_SHARE] < self.config.min_vertical_share
+                logit = torch.where(flat, logit - _LAST, logit)
+            prob = torch.sigmoid(logit)
         if self.config.nms_cell > 0:
             keep = grid_nms(cloud, prob, self.config.nms_cell)
         else:

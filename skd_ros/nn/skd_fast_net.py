@@ -32,6 +32,7 @@ from skd_ros.nn.skd_net import file_sha256
 
 DEFAULT_FAST_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'skd_fast.pt'
 SCALE_FEATURES = 10  # per scale: 8 of the neighbourhood's shape, 2 of the point in it
+VERTICAL_SHARE = 4  # the column of zz / trace at the first of ``scales`` (1 m when shipped)
 _KEY_BASE = 1 << 20  # cells per axis in a key (+-5e5 cells: 250 km at 0.5 m)
 
 

@@ -97,6 +97,12 @@ PIPELINE_PARAMETERS = {
         'skd_fast: keep the best point per grid cell of this size in metres (0: off)',
         (0.0, 100.0),
     ),
+    'min_vertical_share': _pipeline(
+        'min_vertical_share',
+        'skd_fast: points whose 1 m neighbourhood has less vertical spread than this share '
+        'come last (0: off)',
+        (0.0, 1.0),
+    ),
     'voxel_size': _pipeline(
         'voxel_size', 'voxel grid size in metres applied before detection (0: off)', (0.0, 100.0)
     ),
