@@ -31,8 +31,9 @@ from skd_ros.nn.ops import use_kernel
 from skd_ros.nn.skd_net import file_sha256
 
 DEFAULT_FAST_WEIGHTS = Path(__file__).resolve().parents[1] / 'weights' / 'skd_fast.pt'
+POINT_FEATURES = 2  # first: the point's log range and height in the sensor frame
 SCALE_FEATURES = 10  # per scale: 8 of the neighbourhood's shape, 2 of the point in it
-VERTICAL_SHARE = 4  # the column of zz / trace at the first of ``scales`` (1 m when shipped)
+VERTICAL_SHARE = POINT_FEATURES + 2  # zz / trace at the first of ``scales`` (1 m when shipped)
 _KEY_BASE = 1 << 20  # cells per axis in a key (+-5e5 cells: 250 km at 0.5 m)
 
 
@@ -55,7 +56,7 @@ class FastConfig:
     @property
     def feature_dim(self) -> int:
         """Width of ``shape_features``' rows."""
-        return 2 + len(self.scales) * SCALE_FEATURES
+        return POINT_FEATURES + len(self.scales) * SCALE_FEATURES
 
 
 def shape_features(
@@ -248,13 +249,9 @@ class SkdFastNet(nn.Module):
         """
         features = shape_features(cloud, self.config.scales, rows)
         if self.config.relative_count and len(features):
-            counts = [2 + SCALE_FEATURES * s for s in range(len(self.config.scales))]
+            counts = [POINT_FEATURES + SCALE_FEATURES * s for s in range(len(self.config.scales))]
             features[:, counts] -= features[:, counts].median(dim=0).values
         return features
-
-    def score(self, cloud: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """Logits (M,) of the points ``rows`` of ``cloud`` (N,3) (None: every point)."""
-        return self(self.features(cloud, rows))
 
     # -- weights ----------------------------------------------------------------------------
     def save(self, path: str | Path, skd_sha256: str, featnet_sha256: str, **metadata) -> None:
