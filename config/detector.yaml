@@ -11,7 +11,7 @@ skd_detector:
     score_threshold: 0.0        # keep keypoints whose score is at least this
     nms_radius: 0.5             # m, non-maximum suppression radius (0: off)
     nms_cell: 0.5               # m, skd_fast: the best point per grid cell of this size (0: off)
-    min_vertical_share: 0.0     # skd_fast: flatter 1 m neighbourhoods come last (0: off)
+    min_vertical_share: 0.15    # skd_fast: flatter 1 m neighbourhoods come last (0: off)
     voxel_size: 0.2             # m, voxel grid before detection (0: off)
     min_range: 0.0              # m
     max_range: 80.0             # m

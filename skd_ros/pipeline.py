@@ -46,7 +46,7 @@ class PipelineConfig:
     nms_radius: float = 0.5  # m; 0 disables NMS (detectors that use it)
     nms_cell: float = 0.5  # m; skd_fast keeps the best point per grid cell of this size; 0: off
     # skd_fast: points whose 1 m neighbourhood is flatter than this vertical share come last
-    min_vertical_share: float = 0.0
+    min_vertical_share: float = 0.15  # validation: more wide pairs; 0: off
     voxel_size: float = 0.2  # m; 0 disables the voxel grid
     min_range: float = 0.0  # m
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI

@@ -172,12 +172,12 @@ def test_nms_cell_spreads_the_keypoints_one_per_cell():
 
 
 def test_min_vertical_share_puts_flat_neighbourhoods_last():
-    """Off, the student takes open ground; on, only points with vertical structure near them."""
+    """Off, the student takes open ground; on (the default), points near vertical structure."""
     cloud = _scene(n=6000, seed=3)
     share = shape_features(cloud, SkdFastNet.load().config.scales)[:, VERTICAL_SHARE].numpy()
     common = {'detector': 'skd_fast', 'voxel_size': 0.0, 'nms_cell': 0.5}
-    plain = Pipeline(PipelineConfig(**common)).run(cloud.numpy(), num_keypoints=64)
-    upright = Pipeline(PipelineConfig(min_vertical_share=0.15, **common)).run(cloud.numpy(), 64)
+    plain = Pipeline(PipelineConfig(min_vertical_share=0.0, **common)).run(cloud.numpy(), 64)
+    upright = Pipeline(PipelineConfig(**common)).run(cloud.numpy(), 64)  # the default, 0.15
     assert (share[plain.index] < 0.15).sum() >= 5  # flat ground, far from the wall and the pole
     assert len(upright) == 64 and share[upright.index].min() >= 0.15
     with pytest.raises(ConfigError, match='min_vertical_share'):

@@ -34,9 +34,6 @@ if TYPE_CHECKING:
     from skd_ros.pipeline import PipelineConfig
 
 
-_LAST = 20.0  # logits taken from a flat neighbourhood's: below every other point's
-
-
 class SkdFastDetector(Detector):
     """Student likelihood at every point, grid NMS, threshold, top K; 3DFeat-Net at those K."""
 
@@ -60,7 +57,8 @@ class SkdFastDetector(Detector):
             logit = self.net(features)
             if self.config.min_vertical_share > 0:
                 flat = features[:, VERTICAL_SHARE] < self.config.min_vertical_share
-                logit = torch.where(flat, logit - _LAST, logit)
+                below_all = logit.max() - logit.min() + 1.0  # flat points after every other
+                logit = torch.where(flat, logit - below_all, logit)
             prob = torch.sigmoid(logit)
         if self.config.nms_cell > 0:
             keep = grid_nms(cloud, prob, self.config.nms_cell)
