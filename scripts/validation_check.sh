@@ -13,8 +13,8 @@
 #    rs32_norlab consecutive (13): 88 pairs;
 # 3. walk: the map's validation walk (world 27001, 1200 scans), odometry with loop closure.
 # The default detector (skd_fast), K = 512, the protocol's RANSAC. The options go to skd_replay
-# and skd_odometry_eval alike. The simulated sets are made once under SETS (default
-# runs/validation) and reused. Prints scripts/validation_summary.py's table. 9-10 min on 2 cores.
+# (through scripts/wide_validation.sh for the wide sets) and skd_odometry_eval alike. The
+# simulated sets are made once under SETS (default runs/validation) and reused. Prints scripts/validation_summary.py's table. 9-10 min on 2 cores.
 # No evaluation data (kitti00, kitti00_wide) is read.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -41,29 +41,24 @@ replay() {  # replay OUT_DIR DATA [skd_replay options...]
   "$BIN/skd_replay" "$@" "${COMMON[@]}" "${OPTIONS[@]}" --out "$out" >/dev/null
 }
 
+# wide: scripts/wide_validation.sh at each seed, on one copy of its simulated sets (SETS/wide)
+mkdir -p "$SETS/wide"
+for s in "${SEEDS[@]}"; do
+  mkdir -p "$OUT/wide_s$s"
+  ln -sfn "$(realpath "$SETS/wide")" "$OUT/wide_s$s/sets"
+  bash scripts/wide_validation.sh "$OUT/wide_s$s" --detectors skd_fast --reference none \
+    --seed "$s" "${OPTIONS[@]}" >"$OUT/wide_s$s/log.txt" 2>&1
+done
+
 mapfile -t WORLDS < <(grep -v '^#' scripts/validation_worlds.txt)
 for spec in "${WORLDS[@]}"; do
   read -r name seed sensor world rig <<<"$spec"
-  wide=$SETS/wide/$name close=$SETS/close/$name
-  if [ ! -f "$wide/pairs.txt" ]; then
-    "$BIN/skd_simulate" --out "$wide" --pairs 20 --pair-distance 5:30 --seed "$seed" \
-      --sensor "$sensor" --world "$world" --rig "$rig" --overwrite >/dev/null
-  fi
+  close=$SETS/close/$name
   if [ ! -f "$close/pairs.txt" ]; then
     "$BIN/skd_simulate" --out "$close" --pairs 15 --pair-distance 0.5:3 --seed "$seed" \
       --sensor "$sensor" --world "$world" --rig "$rig" --overwrite >/dev/null
   fi
-  for s in "${SEEDS[@]}"; do
-    replay "$OUT/wide_s$s/$name" "$wide" --pairs "$wide/pairs.txt" --seed "$s"
-  done
   replay "$OUT/close/$name" "$close" --pairs "$close/pairs.txt" --seed 0
-done
-for spec in "balm_os0_handheld poses.txt" "hilti_xt32_handheld poses_icp_refined.txt"; do
-  read -r name poses <<<"$spec"
-  for s in "${SEEDS[@]}"; do
-    replay "$OUT/wide_s$s/$name" "$SEQ/$name" --poses "$SEQ/$name/$poses" \
-      --pair-mode distance:1.5:30 --max-pairs 20 --seed "$s"
-  done
 done
 replay "$OUT/close/balm_os0_handheld" "$SEQ/balm_os0_handheld" \
   --poses "$SEQ/balm_os0_handheld/poses.txt" --pair-mode distance:0.3:1.5 --max-pairs 15 --seed 0

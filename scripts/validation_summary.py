@@ -3,7 +3,8 @@
     python scripts/validation_summary.py OUT [OUT ...]
 
 Wide and close: registered pairs and the mean over sets of MS@1m (each set weighs the same),
-from each set's latest ``skd_replay`` run (its one detector at its one K); the walk: loops,
+from each set's latest ``skd_replay`` run (its one detector at its one K; a wide seed's runs lie
+in ``wide_sN/replay/``, ``scripts/wide_validation.sh``'s layout); the walk: loops,
 wrong loops, loop recall, ATE of the odometry alone and with the loops.
 """
 
@@ -62,7 +63,7 @@ def main(argv: list[str]) -> int:
     for out in map(Path, argv):
         seeds = []
         for part in sorted(p for p in out.iterdir() if p.name.startswith(('wide', 'close'))):
-            rows = split_rows(part)
+            rows = split_rows(part / 'replay' if part.name.startswith('wide_s') else part)
             print(f'| {out} | {part.name} | {total(rows)} | {per_set(rows)} |')
             seeds += [rows] if part.name.startswith('wide_s') else []
         if len(seeds) > 1:
