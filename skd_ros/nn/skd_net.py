@@ -145,12 +145,7 @@ class SkdNet(nn.Module):
 
         def build(raw: dict) -> SkdNet:
             raw = dict(raw)
-            context = ContextConfig(
-                **{
-                    k: tuple(v) if isinstance(v, list) else v
-                    for k, v in raw.pop('context').items()
-                }
-            )
+            context = config_from_dict(ContextConfig, raw.pop('context'))
             return cls(config_from_dict(SkdConfig, raw, context=context))
 
         model = load_weights(path, 'SKD', build, keys=('featnet_sha256',))
