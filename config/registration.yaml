@@ -1,7 +1,7 @@
 # skd_registration parameters (defaults). Use: ros2 run skd_ros skd_registration --ros-args
 #   --params-file config/registration.yaml
 # read-only: autostart, icp_refine, qos_reliability, points_qos_reliability, qos_depth, publish_tf,
-# mapping, map_file, map_save_path, map_frame.
+# mapping, map_file, map_save_path, descriptor_weights, map_frame.
 skd_registration:
   ros__parameters:
     autostart: true
@@ -32,6 +32,7 @@ skd_registration:
     mapping: false              # keyframes + loop closure -> skd/map/pose, skd/map/loops
     map_file: ''                # a saved map (.mcap): localise every scan in it (no initial guess)
     map_save_path: ''           # mapping: write the map here on deactivation
+    descriptor_weights: ''      # the detector node's describing network (checked on map_file)
     map_frame: map
     # frames and transport
     odom_frame: odom

@@ -186,3 +186,34 @@ def test_the_node_answers_while_autostart_loads_its_map(tmp_path):
         assert 'localising in' in ros.read_log('map_held')
     finally:
         tester.close()
+
+
+def test_a_map_another_network_described_is_refused_until_the_node_names_it(tmp_path):
+    """The map records its describing network; the node checks it against descriptor_weights."""
+    ros = _ros()
+    from skd_ros.mapping.map_file import descriptor_id
+
+    theirs = tmp_path / 'their_featnet.pt'
+    theirs.write_bytes(b'a fine-tune of their own')
+    keypoint_map = _random_map()
+    keypoint_map.info['descriptor'] = descriptor_id(theirs)
+    map_path = save_map(keypoint_map, tmp_path / 'theirs.mcap')
+    tester = ros.RosTester(ros.random_domain(), 'map_network_tester')
+    shipped = ['-p', f'map_file:={map_path}', '-p', 'publish_tf:=false']
+    named = [*shipped, '-p', f'descriptor_weights:={theirs}',
+             '-r', '__node:=skd_registration_named']  # fmt: skip
+    try:
+        with (
+            ros.node_process('skd_registration', shipped, 'map_shipped'),
+            ros.node_process('skd_registration', named, 'map_named'),
+        ):
+            refused = ros.LifecycleClient(tester, 'skd_registration')
+            accepted = ros.LifecycleClient(tester, 'skd_registration_named')
+            assert accepted.wait_for('active', START_TIMEOUT_S), ros.read_log('map_named')
+            assert refused.wait_for('unconfigured', START_TIMEOUT_S)
+            assert tester.spin_until(
+                lambda: 'described by the network' in ros.read_log('map_shipped'), 30.0
+            ), ros.read_log('map_shipped')
+            assert refused.state() == 'unconfigured'
+    finally:
+        tester.close()

@@ -11,9 +11,8 @@ from rosbags.highlevel import AnyReader
 from skd_ros.datasets import BagWriter
 from skd_ros.mapping.keyframes import Keyframe, KeypointMap, MapError
 from skd_ros.mapping.localise import Localiser
-from skd_ros.mapping.map_file import load_map, save_map
+from skd_ros.mapping.map_file import descriptor_id, load_map, save_map
 from skd_ros.mapping.mapper import Mapper, MapperConfig
-from skd_ros.mapping.offline import descriptor_id
 from skd_ros.mapping.place import PlaceConfig, PlaceIndex, global_descriptor
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS, FeatNet
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
@@ -207,7 +206,8 @@ def test_skd_map_builds_prints_and_localises_a_recording(tmp_path, capsys):
     assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(tmp_path / 'x'),
                          '--describe-samples', '64', '--no-progress']) == 2  # fmt: skip
     assert 'described with 128 samples' in capsys.readouterr().err
-    assert f'descriptor:   {descriptor_id(Pipeline(PipelineConfig()))}' in printed
+    shipped = descriptor_id(Pipeline(PipelineConfig()).descriptor_weights)
+    assert f'descriptor:   {shipped}' in printed
     other = tmp_path / 'other.pt'  # another descriptor network
     FeatNet.load(DEFAULT_WEIGHTS).save(other, note='another file')
     assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(tmp_path / 'x'),

@@ -32,6 +32,7 @@ from skd_ros.datasets._geometry import matrix_from_pose_msg
 from skd_ros.datasets.bag_writer import header_message, pose_message
 from skd_ros.datasets.rosbag import header_stamp_ns
 from skd_ros.mapping.keyframes import Keyframe, KeypointMap, MapError
+from skd_ros.nn.skd_net import file_sha256
 from skd_ros.nodes.messages import descriptors_cloud, descriptors_from_cloud
 
 FORMAT_VERSION = '1'
@@ -44,6 +45,11 @@ _TYPES = get_typestore(Stores.ROS2_JAZZY)
 # what reading a damaged file raises: mcap's records, zstd/lz4 chunks (RuntimeError), CDR
 _UNREADABLE = (McapError, ZstdError, RuntimeError, SerdeError, struct.error, EOFError, OSError,
                KeyError, ValueError)  # fmt: skip
+
+
+def descriptor_id(weights: str | Path) -> str:
+    """Return what a map records of its describing network: its file's SHA-256, 16 digits."""
+    return file_sha256(weights)[:16]
 
 
 def save_map(keypoint_map: KeypointMap, path: str | Path) -> Path:

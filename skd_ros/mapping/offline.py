@@ -19,8 +19,8 @@ from skd_ros.datasets import open_dataset
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.mapping.keyframes import KeypointMap, MapError
 from skd_ros.mapping.localise import MODES, Localiser, LocaliserConfig
+from skd_ros.mapping.map_file import descriptor_id
 from skd_ros.mapping.mapper import Mapper, MapperConfig
-from skd_ros.nn.skd_net import file_sha256
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import Pipeline, PipelineConfig
 from skd_ros.registration import pose_errors
@@ -56,11 +56,6 @@ class BuildConfig:
     map_frame: str = 'map'
 
 
-def descriptor_id(pipeline: Pipeline) -> str:
-    """Return the first 16 hex digits of the describing network's SHA-256 (maps record it)."""
-    return file_sha256(pipeline.descriptor_weights)[:16]
-
-
 def _scans(recording: Recording, progress: bool, desc: str):
     """Yield (scan, T_world_sensor or None) of ``recording``, its own or the given poses."""
     options = {'pose_topic': recording.gt_topic} if recording.gt_topic else {}
@@ -94,7 +89,7 @@ def build_map(
         'detector': config.pipeline.detector,
         'num_keypoints': str(config.num_keypoints),
         'describe_samples': str(config.pipeline.describe_samples),
-        'descriptor': descriptor_id(pipeline),
+        'descriptor': descriptor_id(pipeline.descriptor_weights),
         'poses': 'given' if use_poses else 'odometry + loop closure',
         'source': str(recording.path),
     }
@@ -194,13 +189,9 @@ def localise_recording(
                        f'{config.pipeline.describe_samples}: their descriptors do not match; '
                        f'localise with --describe-samples {built}')  # fmt: skip
     pipeline = Pipeline(config.pipeline)
-    ours = descriptor_id(pipeline)  # a hash of the weights file: once
-    built = keypoint_map.info.get('descriptor', ours)
-    if built != ours:
-        raise MapError(f'the map was described by the network {built} (sha256 prefix), this run '
-                       f'by {ours} ({pipeline.descriptor_weights}): their '
-                       'descriptors do not match; localise with --descriptor-weights naming '
-                       "the map's network")  # fmt: skip
+    weights = str(pipeline.descriptor_weights)
+    fix = 'localise with --descriptor-weights'
+    keypoint_map.require_descriptor(descriptor_id(weights), weights, fix)
     localiser = Localiser(keypoint_map, config.localiser)
     positions = keypoint_map.poses()[:, :3, 3]
     ranks = max(PLACE_RECALL_AT[-1], config.kiss_candidates)

@@ -15,7 +15,8 @@ loops are closed as they come; ``skd/map/pose`` and ``skd/map/odometry`` carry t
 in ``map_frame``, ``skd/map/loops`` the loop constraints (a MarkerArray for RViz / Foxglove), and
 ``map_save_path`` gets the map on deactivation. With ``map_file`` every scan is localised in that
 saved map with no initial guess (tracked after a fix, found again after a kidnap); a map file
-that cannot be read fails the configuration with its reason (the node stays up, unconfigured).
+that cannot be read, or that another network described (``descriptor_weights``), fails the
+configuration with its reason (the node stays up, unconfigured).
 The diagnostics name ``map_frame`` and the ``pose_source`` of each output.
 
 What each state owns: inactive (``on_configure``): the validated OdometryConfig, the chain and the
@@ -46,8 +47,9 @@ from skd_ros.datasets._geometry import matrix_to_quat
 from skd_ros.datasets.rosbag import header_stamp_ns
 from skd_ros.mapping.keyframes import MapError
 from skd_ros.mapping.localise import Localiser
-from skd_ros.mapping.map_file import load_map, save_map
+from skd_ros.mapping.map_file import descriptor_id, load_map, save_map
 from skd_ros.mapping.mapper import Mapper, MapperConfig
+from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nodes.common import (
     ParameterBinding,
     ParameterSpec,
@@ -172,6 +174,13 @@ PARAMETERS = {
     'map_save_path': ParameterSpec(
         '', 'mapping: write the map here (.mcap) on deactivation', read_only=True
     ),
+    'descriptor_weights': ParameterSpec(
+        '',
+        "the network that describes skd/descriptors (the detector node's descriptor_weights, "
+        'else its featnet_weights); empty: the shipped featnet.pt. A map_file described by '
+        'another is refused; a saved map records it',
+        read_only=True,
+    ),
     'map_frame': ParameterSpec(
         'map', 'frame of skd/map/pose, skd/map/odometry and the map', read_only=True
     ),
@@ -246,10 +255,14 @@ class RegistrationNode(ScanNode):
         if mapping and map_file:
             raise MapError('mapping and map_file exclude each other: build a map or localise')
         frame = self.get_parameter('map_frame').value
+        weights = self.get_parameter('descriptor_weights').value or str(DEFAULT_WEIGHTS)
         if mapping:
-            self._mapper = Mapper(MapperConfig(ransac=config.ransac), frame)
+            info = {'descriptor': descriptor_id(weights)}
+            self._mapper = Mapper(MapperConfig(ransac=config.ransac), frame, info)
         elif map_file:
             keypoint_map = load_map(map_file)
+            fix = 'set descriptor_weights (here and on skd_detector)'
+            keypoint_map.require_descriptor(descriptor_id(weights), weights, fix)
             self._localiser = Localiser(keypoint_map)
             self.get_logger().info(
                 f'localising in {map_file}: {len(keypoint_map)} keyframes in frame '
