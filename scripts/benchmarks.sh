@@ -101,12 +101,21 @@ wide() {
       --detectors skd_fast,skd,featnet,random --reference skd_fast+fpfh,kiss-matcher \
       --num-keypoints 512 --no-progress --seed "$s" --out "$o/baselines_s$s/kitti00_wide"
   done
-  # [wide-3b]
-  bash scripts/wide_validation.sh "$o/fpfh" --detectors skd_fast,skd_fast+fpfh --reference none \
-    | tee "$o/fpfh_table.md"
-  "$BIN/skd_replay" "$KW" --pairs "$KW/pairs_refined.txt" --random-yaw \
-    --detectors skd_fast,skd_fast+fpfh --reference none --num-keypoints 512 --no-progress \
-    --out "$o/fpfh/kitti00_wide"
+  # [wide-3b] at seeds 0, 1 and 2 (seeds 1 and 2 on wide-3's sets)
+  local f
+  for s in 0 1 2; do
+    f=$o/fpfh
+    if [ "$s" != 0 ]; then
+      f=$o/fpfh_s$s
+      mkdir -p "$f"
+      ln -sfn ../baselines/sets "$f/sets"
+    fi
+    bash scripts/wide_validation.sh "$f" --detectors skd_fast,skd_fast+fpfh --reference none \
+      --seed "$s" | tee "${f}_table.md"
+    "$BIN/skd_replay" "$KW" --pairs "$KW/pairs_refined.txt" --random-yaw \
+      --detectors skd_fast,skd_fast+fpfh --reference none --num-keypoints 512 --no-progress \
+      --seed "$s" --out "$f/kitti00_wide"
+  done
   # [wide-4]
   "$BIN/python" scripts/density_table.py | tee "$o/density.md"
   # [wide-5a]
