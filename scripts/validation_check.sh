@@ -14,7 +14,8 @@
 # 3. walk: the map's validation walk (world 27001, 1200 scans), odometry with loop closure.
 # The default detector (skd_fast), K = 512, the protocol's RANSAC. The options go to skd_replay
 # (through scripts/wide_validation.sh for the wide sets) and skd_odometry_eval alike. The
-# simulated sets are made once under SETS (default runs/validation) and reused. Prints scripts/validation_summary.py's table. 9-10 min on 2 cores.
+# simulated sets are made once under SETS (default runs/validation) and reused. Prints
+# scripts/validation_summary.py's table. 9-10 min on 2 cores.
 # No evaluation data (kitti00, kitti00_wide) is read.
 set -euo pipefail
 cd "$(dirname "$0")/.."

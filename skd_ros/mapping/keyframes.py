@@ -69,18 +69,6 @@ class KeypointMap:
         self.keyframes.append(keyframe)
         return len(self.keyframes) - 1
 
-    def require_descriptor(self, ours: str, weights: str, fix: str) -> None:
-        """Raise ``MapError`` unless the map's record of its describing network is ``ours``.
-
-        ``ours``: ``map_file.descriptor_id(weights)``; a map without the record passes.
-        ``fix`` ends the message: how this user names the map's network.
-        """
-        built = self.info.get('descriptor', ours)
-        if built != ours:
-            raise MapError(f'the map was described by the network {built} (sha256 prefix), this '
-                           f'run by {ours} ({weights}): their descriptors do not match; '
-                           f"{fix} naming the map's network")  # fmt: skip
-
     @property
     def descriptor_dim(self) -> int:
         """Descriptor width (0 for an empty map)."""

@@ -52,6 +52,20 @@ def descriptor_id(weights: str | Path) -> str:
     return file_sha256(weights)[:16]
 
 
+def require_descriptor(keypoint_map: KeypointMap, weights: str, fix: str) -> None:
+    """Raise ``MapError`` unless the network at ``weights`` described ``keypoint_map``.
+
+    A map without the record passes. ``fix`` ends the message: how this user names the map's
+    network.
+    """
+    ours = descriptor_id(weights)
+    built = keypoint_map.info.get('descriptor', ours)
+    if built != ours:
+        raise MapError(f'the map was described by the network {built} (sha256 prefix), this '
+                       f'run by {ours} ({weights}): their descriptors do not match; '
+                       f"{fix} naming the map's network")  # fmt: skip
+
+
 def save_map(keypoint_map: KeypointMap, path: str | Path) -> Path:
     """Write ``keypoint_map`` to ``path`` (.mcap), atomically: a crash leaves no half file."""
     path = Path(path)

@@ -19,7 +19,7 @@ from skd_ros.datasets import open_dataset
 from skd_ros.datasets.kitti import read_kitti_poses
 from skd_ros.mapping.keyframes import KeypointMap, MapError
 from skd_ros.mapping.localise import MODES, Localiser, LocaliserConfig
-from skd_ros.mapping.map_file import descriptor_id
+from skd_ros.mapping.map_file import descriptor_id, require_descriptor
 from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig
 from skd_ros.pipeline import Pipeline, PipelineConfig
@@ -191,7 +191,7 @@ def localise_recording(
     pipeline = Pipeline(config.pipeline)
     weights = str(pipeline.descriptor_weights)
     fix = 'localise with --descriptor-weights'
-    keypoint_map.require_descriptor(descriptor_id(weights), weights, fix)
+    require_descriptor(keypoint_map, weights, fix)
     localiser = Localiser(keypoint_map, config.localiser)
     positions = keypoint_map.poses()[:, :3, 3]
     ranks = max(PLACE_RECALL_AT[-1], config.kiss_candidates)

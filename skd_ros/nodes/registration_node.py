@@ -47,7 +47,7 @@ from skd_ros.datasets._geometry import matrix_to_quat
 from skd_ros.datasets.rosbag import header_stamp_ns
 from skd_ros.mapping.keyframes import MapError
 from skd_ros.mapping.localise import Localiser
-from skd_ros.mapping.map_file import descriptor_id, load_map, save_map
+from skd_ros.mapping.map_file import descriptor_id, load_map, require_descriptor, save_map
 from skd_ros.mapping.mapper import Mapper, MapperConfig
 from skd_ros.nn.featnet import DEFAULT_WEIGHTS
 from skd_ros.nodes.common import (
@@ -262,7 +262,7 @@ class RegistrationNode(ScanNode):
         elif map_file:
             keypoint_map = load_map(map_file)
             fix = 'set descriptor_weights (here and on skd_detector)'
-            keypoint_map.require_descriptor(descriptor_id(weights), weights, fix)
+            require_descriptor(keypoint_map, weights, fix)
             self._localiser = Localiser(keypoint_map)
             self.get_logger().info(
                 f'localising in {map_file}: {len(keypoint_map)} keyframes in frame '
