@@ -11,16 +11,18 @@
 #    moves the count by up to 6 of 120);
 # 2. close: those worlds 0.5-3 m apart (15 pairs each), balm_os0_handheld at 0.3-1.5 m (15),
 #    rs32_norlab consecutive (13): 88 pairs;
-# 3. walk: the map's validation walk (world 27001, 1200 scans), odometry with loop closure.
+# 3. walk: the map's validation walk (world 27001, 1200 scans), odometry with loop closure;
+# 4. reloc: a second walk through world 27001 (300 scans) localised in a map of the walk built
+#    with its true poses (`skd_map build --use-poses`, then `skd_map localise`).
 # The default detector (skd_fast), K = 512, the protocol's RANSAC. The options go to skd_replay
-# (through scripts/wide_validation.sh for the wide sets) and skd_odometry_eval alike. The
+# (through scripts/wide_validation.sh for the wide sets), skd_odometry_eval and skd_map alike. The
 # simulated sets are made once under SETS (default runs/validation) and reused. Prints
-# scripts/validation_summary.py's table. 9-10 min on 2 cores.
+# scripts/validation_summary.py's table. 14-15 min on 2 cores.
 # No evaluation data (kitti00, kitti00_wide) is read.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -lt 1 ]; then
-  echo "usage: $0 OUT [skd_replay / skd_odometry_eval pipeline options...]" >&2
+  echo "usage: $0 OUT [skd_replay / skd_odometry_eval / skd_map pipeline options...]" >&2
   exit 2
 fi
 OUT=$1
@@ -74,4 +76,14 @@ if [ ! -f "$walk/poses.txt" ]; then
 fi
 "$BIN/skd_odometry_eval" "$walk" --solvers ransac --loop-closure --no-kiss-icp --no-progress \
   "${OPTIONS[@]}" --out "$OUT/walk" >/dev/null
+pass2=$SETS/reloc_27001
+if [ ! -f "$pass2/poses.txt" ]; then
+  "$BIN/skd_simulate" --out "$pass2" --scans 300 --seed 102 --world-seed 27001 --rate-hz 2 \
+    --pose-frame world --sensor vlp16 --world construction --rig handheld --overwrite >/dev/null
+fi
+mkdir -p "$OUT/reloc"
+"$BIN/skd_map" build "$walk" --use-poses --no-progress "${OPTIONS[@]}" \
+  --out "$OUT/reloc/map.mcap" >/dev/null
+"$BIN/skd_map" localise "$OUT/reloc/map.mcap" "$pass2" --no-progress "${OPTIONS[@]}" \
+  --out "$OUT/reloc" >/dev/null
 "$BIN/python" scripts/validation_summary.py "$OUT"

@@ -5,7 +5,8 @@
 Wide and close: registered pairs and the mean over sets of MS@1m (each set weighs the same),
 from each set's latest ``skd_replay`` run (its one detector at its one K; a wide seed's runs lie
 in ``wide_sN/replay/``, ``scripts/wide_validation.sh``'s layout); the walk: loops,
-wrong loops, loop recall, ATE of the odometry alone and with the loops.
+wrong loops, loop recall, ATE of the odometry alone and with the loops; the relocalisation:
+scans localised (and of those over the map), place recall@1.
 """
 
 from __future__ import annotations
@@ -53,12 +54,21 @@ def walk_summary(folder: Path) -> str:
     )
 
 
+def reloc_summary(folder: Path) -> str:
+    """Return scans localised, of them in the map, and place recall@1 of ``skd_map localise``."""
+    result = json.loads((folder / 'results.json').read_text())
+    return (
+        f'{result["localised"]} of {result["scans"]} localised ({result["localised_in_map"]} of '
+        f'{result["in_map"]} over the map), recall@1 {result["place_recall"]["@1"]:.3f}'
+    )
+
+
 def main(argv: list[str]) -> int:
     """Print the table of the folders ``argv``; 2 without any."""
     if not argv:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
-    print('| run | part | registered, mean MS@1m / the walk | per set |')
+    print('| run | part | registered, mean MS@1m / the walk / relocalisation | per set |')
     print('|---|---|---|---|')
     for out in map(Path, argv):
         seeds = []
@@ -73,6 +83,8 @@ def main(argv: list[str]) -> int:
             print(f'| {out} | wide, {len(seeds)} seeds | {total(pooled)} | |')
         if (out / 'walk').is_dir():
             print(f'| {out} | walk | {walk_summary(out / "walk")} | |')
+        if (out / 'reloc' / 'results.json').is_file():
+            print(f'| {out} | reloc | {reloc_summary(out / "reloc")} | |')
     return 0
 
 
