@@ -17,7 +17,8 @@ skd_detector:
     max_range: 80.0             # m
     max_points: 32768           # random subsample after voxelisation
     num_candidates: 4096        # points scored per scan (SKD is trained at 4096)
-    describe_samples: 128       # points per 2 m ball of each descriptor (trained at 64)
+    describe_samples: 128       # points per ball of each descriptor (trained at 64)
+    describe_radii: [2.0, 4.0]  # m, one 32-D descriptor part per ball radius (trained at 2)
     device: cpu                 # cpu | cuda | cuda:N
     precision: auto             # auto: bf16 where native (AMX, AVX-512 BF16, CUDA) | fp32 | bf16
     featnet_weights: ''         # empty: the shipped skd_ros/weights/featnet.pt (detectors)

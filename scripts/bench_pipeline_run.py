@@ -2,11 +2,12 @@
 
     .venv/bin/python scripts/bench_pipeline_run.py [--detector skd_fast] [--threads 2]
         [--precision auto|fp32|bf16|-] [--runs 20] [--scan ../shared/data/kitti00/000000.bin]
-        [--paced-seconds 300 --rate 10]
+        [--describe-samples N] [--describe-radii M [M ...]] [--paced-seconds 300 --rate 10]
 
 A bench, not a test. With the default detector (skd_fast) ``substages_median_ms`` times each
 step of a scan alone on the same scan (crop + voxel grid, shape features, the student's MLP,
-grid NMS, ball query, 3DFeat-Net orientation + descriptor), N runs each. ``--paced-seconds``
+grid NMS, ball query, 3DFeat-Net orientation + descriptor, then the ball query and descriptor of
+each further ball of ``describe_radii``), N runs each. ``--paced-seconds``
 then runs the scan at ``--rate`` Hz for that long and reports the median per 30 s window
 (whether a long stream slows the pipeline itself). ``--precision -``
 leaves the field out of the config (for code from before
@@ -20,6 +21,7 @@ import json
 import os
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--scan', type=Path, default=SCAN)
     p.add_argument('--num-candidates', type=int, default=None)
     p.add_argument('--describe-samples', type=int, default=None, help="default: the pipeline's")
+    p.add_argument(
+        '--describe-radii', type=float, nargs='+', default=None, help="default: the pipeline's"
+    )
     p.add_argument('--paced-seconds', type=float, default=0.0)
     p.add_argument('--rate', type=float, default=10.0, help='Hz, with --paced-seconds')
     p.add_argument('--featnet-weights', default=None, help='default: shipped')
@@ -59,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     fields = {'detector': args.detector}
     if args.precision != '-':
         fields['precision'] = args.precision
+    if args.describe_radii is not None:
+        fields['describe_radii'] = tuple(args.describe_radii)
     for name in (
         'num_candidates',
         'describe_samples',
@@ -136,6 +143,17 @@ def substages(pipeline: Pipeline, points: np.ndarray, runs: int) -> dict[str, fl
                 model, cloud, centers, dtype=detector.dtype, num_samples=samples
             ),
         }
+        orientation = infer(model, cloud, centers, dtype=detector.dtype, describe=False)
+        for radius in pipeline.config.describe_radii:
+            if radius == model.config.radius:
+                continue
+            steps[f'ball query, {radius:g} m'] = partial(
+                ball_query, cloud[None], centers[None], radius, samples
+            )
+            steps[f'3DFeat-Net descriptor, {radius:g} m'] = partial(
+                infer, model, cloud, centers, dtype=detector.dtype, num_samples=samples,
+                orientation=orientation['orientation'], radius=radius,
+            )  # fmt: skip
         out = {}
         for name, step in steps.items():
             step()

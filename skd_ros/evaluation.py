@@ -464,7 +464,16 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         '--describe-samples',
         type=int,
         default=PipelineConfig.describe_samples,
-        help='points per 2 m ball of each descriptor (the 3DFeat-Net was trained with 64)',
+        help='points per ball of each descriptor (the 3DFeat-Net was trained with 64)',
+    )
+    parser.add_argument(
+        '--describe-radii',
+        type=float,
+        nargs='+',
+        default=list(PipelineConfig.describe_radii),
+        metavar='M',
+        help='ball radii of the descriptor, metres: one 32-D part per radius, concatenated '
+        '(the 3DFeat-Net was trained at 2)',
     )
     parser.add_argument(
         '--nms-cell',
@@ -497,6 +506,7 @@ def pipeline_from(args: argparse.Namespace, **fields: Any) -> PipelineConfig:
         skd_fast_weights=args.skd_fast_weights,
         num_candidates=args.num_candidates,
         describe_samples=args.describe_samples,
+        describe_radii=tuple(args.describe_radii),
         nms_cell=args.nms_cell,
         min_vertical_share=args.min_vertical_share,
         precision=args.precision,

@@ -7,16 +7,22 @@ This is the one place where a scan enters and keypoints leave. Stages (``Pipelin
 2. detect: the configured detector chooses keypoints in the preprocessed cloud;
 3. describe: the descriptor network (a 3DFeat-Net: ``descriptor_weights``, by default the
    detectors' ``featnet_weights``) regresses the orientation at each keypoint from the points
-   of its 2 m ball it was trained with (64) and computes the 32-D descriptor there from
-   ``describe_samples`` of them, whatever the detector. Detectors that score with a 3DFeat-Net
+   of its 2 m ball it was trained with (64), then describes each keypoint once per ball radius
+   of ``describe_radii`` from ``describe_samples`` points of that ball (a larger ball seen as a
+   coarser copy of the trained one: the context that still matches from 5-30 m away), and
+   concatenates the 32-D parts into one L2-normalised descriptor, whatever the detector.
+   Detectors that score with a 3DFeat-Net
    (``skd``'s saliency, ``featnet``'s attention) keep ``featnet_weights``, the network they were
    trained for: another descriptor network needs no detector retrained.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +36,8 @@ from skd_ros.nn.featnet_infer import infer
 from skd_ros.nn.ops import crop, voxel_downsample
 
 WEIGHTS_FIELDS = ('featnet_weights', 'descriptor_weights', 'skd_weights', 'skd_fast_weights')
+MAX_DESCRIBE_RADII = 4
+MAX_DESCRIBE_RADIUS_M = 20.0
 
 
 class ConfigError(ValueError):
@@ -52,7 +60,8 @@ class PipelineConfig:
     max_range: float = 80.0  # m; HDL-64E returns end near 80 m on KITTI
     max_points: int = 32_768  # cap after voxelisation (a KITTI scan has ~32k voxels)
     num_candidates: int = 4096  # points scored by attention/saliency (SKD is trained at 4096)
-    describe_samples: int = 128  # points per 2 m ball per descriptor (orientation: the trained 64)
+    describe_samples: int = 128  # points per ball per descriptor (orientation: the trained 64)
+    describe_radii: tuple[float, ...] = (2.0, 4.0)  # m; one 32-D part per ball radius
     device: str = 'cpu'
     precision: str = 'auto'  # detection branch: auto (bf16 where native), fp32, bf16
     featnet_weights: str | None = None  # None: the shipped skd_ros/weights/featnet.pt
@@ -88,6 +97,19 @@ class PipelineConfig:
                 _fail(name, value, 'a finite number >= 0')
         if self.min_vertical_share > 1:
             _fail('min_vertical_share', self.min_vertical_share, 'a number in [0, 1]')
+        radii = self.describe_radii
+        if (
+            not isinstance(radii, tuple)
+            or not 1 <= len(radii) <= MAX_DESCRIBE_RADII
+            or len(set(radii)) != len(radii)
+            or not all(_is_number(r) and 0 < r <= MAX_DESCRIBE_RADIUS_M for r in radii)
+        ):
+            _fail(
+                'describe_radii',
+                radii,
+                f'a tuple of 1-{MAX_DESCRIBE_RADII} distinct radii in '
+                f'(0, {MAX_DESCRIBE_RADIUS_M}] m',
+            )
         if not self.max_range > self.min_range:
             _fail('max_range', self.max_range, f'> min_range ({self.min_range})')
         if self.device != 'cpu' and not self.device.startswith('cuda'):
@@ -107,7 +129,8 @@ class PipelineConfig:
         """Build and validate from a YAML/ROS-parameter dict; unknown keys are an error.
 
         An empty string for a ``WEIGHTS_FIELDS`` field means the shipped weights (ROS
-        parameters cannot be None). Integers given for float fields are accepted.
+        parameters cannot be None). Integers given for float fields are accepted, and any
+        sequence (a YAML list, a ROS double array) for ``describe_radii``.
         """
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(values) - set(known))
@@ -117,6 +140,9 @@ class PipelineConfig:
         for name in WEIGHTS_FIELDS:
             if values.get(name) == '':
                 values[name] = None
+        radii = values.get('describe_radii')
+        if isinstance(radii, Sequence) and not isinstance(radii, str):
+            values['describe_radii'] = tuple(float(r) if _is_number(r) else r for r in radii)
         for name, value in values.items():
             if (
                 known[name].type == 'float'
@@ -132,9 +158,9 @@ class Keypoints:
     """Pipeline output for one scan.
 
     ``xyz`` (K,3) float32: keypoint positions (voxel averages, where the descriptor was
-    computed); ``score`` (K,) float32, descending; ``descriptor`` (K,32) float32, L2-normalised;
-    ``index`` (K,) int64: the input row nearest each keypoint's voxel average;
-    ``timings_ms``: preprocess, detect, describe.
+    computed); ``score`` (K,) float32, descending; ``descriptor`` (K,D) float32, L2-normalised
+    (D: 32 per radius of ``describe_radii``); ``index`` (K,) int64: the input row nearest each
+    keypoint's voxel average; ``timings_ms``: preprocess, detect, describe.
     """
 
     xyz: np.ndarray
@@ -161,13 +187,17 @@ class Pipeline:
         if describer.resolve() != weights.resolve():
             self.describer = FeatNet.load(describer, device=self.config.device)
         self.descriptor_weights = describer  # the file whose network describes
-        self.descriptor_dim = self.describer.config.descriptor_dim
+        self.descriptor_dim = self.describer.config.descriptor_dim * len(
+            self.config.describe_radii
+        )
         # a detector's orientations are reused when its network describes (the detection branch
-        # takes the trained samples whatever we describe), its descriptors only if also sampled
-        # as ours would be
+        # takes the trained samples and ball whatever we describe), its descriptors only if also
+        # sampled as ours would be
         self._reuse_orientations = self.describer is self.model
-        self._reuse_descriptors = self._reuse_orientations and (
-            self.config.describe_samples == self.model.config.num_samples
+        self._reuse_descriptors = (
+            self._reuse_orientations
+            and self.config.describe_samples == self.model.config.num_samples
+            and self.config.describe_radii == (self.model.config.radius,)
         )
 
     def preprocess(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -231,7 +261,7 @@ class Pipeline:
         )
 
     def describe_at(self, points: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-        """Descriptors (K,32) float32 at arbitrary positions ``xyz`` (K,3) of the cloud ``points``.
+        """Descriptors (K,D) float32 at arbitrary positions ``xyz`` (K,3) of the cloud ``points``.
 
         The cloud is preprocessed as in ``run``; orientation is regressed at each position.
         For detectors that live outside the pipeline (e.g. Open3D ISS baselines).
@@ -244,19 +274,38 @@ class Pipeline:
     def _describe(
         self, cloud: torch.Tensor, centers: torch.Tensor, orientation: torch.Tensor | None = None
     ) -> np.ndarray:
-        """Descriptors at ``centers``; ``orientation`` (K,2): the regressed one, if known."""
+        """Descriptors at ``centers``; ``orientation`` (K,2): the regressed one, if known.
+
+        The orientation comes from the trained ball; each radius of ``describe_radii`` adds
+        its unit 32-D part, and the concatenation is scaled back to unit length.
+        """
         if centers.shape[0] == 0 or cloud.shape[0] == 0:
             return np.zeros((centers.shape[0], self.descriptor_dim), dtype=np.float32)
+        radii, trained = self.config.describe_radii, self.describer.config.radius
+        describe = partial(
+            infer,
+            self.describer,
+            cloud,
+            centers,
+            dtype=self.detector.dtype,
+            num_samples=self.config.describe_samples,
+        )
+        parts = {}
         with torch.inference_mode():
-            out = infer(
-                self.describer,
-                cloud,
-                centers,
-                dtype=self.detector.dtype,
-                orientation=orientation,
-                num_samples=self.config.describe_samples,
-            )
-        return out['descriptor'].float().cpu().numpy()
+            if orientation is None:  # regressed in the trained ball, with its part if we use it
+                out = describe(radius=trained, describe=trained in radii)
+                orientation = out['orientation']
+                if trained in radii:
+                    parts[trained] = out['descriptor']
+            for radius in radii:
+                if radius not in parts:
+                    parts[radius] = describe(orientation=orientation, radius=radius)['descriptor']
+            descriptor = torch.cat([parts[r] for r in radii], dim=1) / len(radii) ** 0.5
+        return descriptor.float().cpu().numpy()
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _fail(name: str, value: Any, allowed: str) -> None:

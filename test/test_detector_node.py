@@ -202,7 +202,7 @@ def test_keypoints_and_descriptors_of_a_simulated_scan(detector, scans):
         assert msg.header.frame_id == 'velodyne'
         assert msg.width == K and msg.height == 1
     assert [f.name for f in keypoints.fields] == ['x', 'y', 'z', 'score']
-    assert [f.name for f in descriptors.fields] == ['x', 'y', 'z', 'score', *descriptor_fields(32)]
+    assert [f.name for f in descriptors.fields] == ['x', 'y', 'z', 'score', *descriptor_fields(64)]
     assert all(f.datatype == PointField.FLOAT32 and f.count == 1 for f in descriptors.fields)
     xyz, score, descriptor = descriptors_from_cloud(descriptors)
     kp = read_points(keypoints)
@@ -225,7 +225,7 @@ def test_kitti_scan(detector):
     assert output, read_log('detector')
     xyz, _, descriptor = descriptors_from_cloud(output[1])
     assert output[1].header.frame_id == 'velo_link'
-    assert len(xyz) == K and descriptor.shape == (K, 32)
+    assert len(xyz) == K and descriptor.shape == (K, 64)
     assert np.all(np.linalg.norm(xyz, axis=1) <= 80.0 + 1e-3)  # max_range default
 
 
@@ -236,6 +236,7 @@ def test_runtime_parameters(detector, tester, scans):
         'detector': 'no_such_detector',
         'featnet_weights': '/nonexistent/featnet.pt',
         'max_range': -1.0,
+        'describe_radii': [2.0, 2.0],  # a radius twice
         'qos_depth': 3,  # read-only
     }
     for name, value in rejected.items():
@@ -245,15 +246,23 @@ def test_runtime_parameters(detector, tester, scans):
     (result,) = tester.set_parameters('skd_detector', detector='no_such_detector')
     assert 'detector' in result.reason and 'featnet' in result.reason
 
-    results = tester.set_parameters('skd_detector', num_keypoints=40, frame_id='override')
+    (result,) = tester.set_parameters('skd_detector', describe_radii=[2.0, 2.0])
+    assert 'describe_radii' in result.reason and 'distinct' in result.reason
+
+    results = tester.set_parameters(
+        'skd_detector', num_keypoints=40, frame_id='override', describe_radii=[2.0]
+    )
     assert all(r.successful for r in results), results
     try:
         output = probe.request(cloud(scans[1][0]))
         assert output, read_log('detector')
         assert output[0].width == 40 and output[1].width == 40
         assert output[0].header.frame_id == 'override'
+        assert descriptors_from_cloud(output[1])[2].shape == (40, 32)  # the 2 m part alone
     finally:
-        tester.set_parameters('skd_detector', num_keypoints=K, frame_id='')
+        tester.set_parameters(
+            'skd_detector', num_keypoints=K, frame_id='', describe_radii=[2.0, 4.0]
+        )
 
 
 def _bad_clouds() -> dict[str, tuple[PointCloud2, str]]:

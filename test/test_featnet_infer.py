@@ -1,6 +1,8 @@
 """Fused 3DFeat-Net inference: equal to the training model's forward in fp32, close in bf16."""
 
+import copy
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -42,6 +44,21 @@ def test_description_samples_leave_the_detection_branch_at_the_trained_count(sam
     assert (other['descriptor'] - trained['descriptor']).abs().max() > 1e-2
     given = infer(model, pts, centers, num_samples=samples, orientation=trained['orientation'])
     torch.testing.assert_close(given['descriptor'], other['descriptor'])
+
+
+def test_a_larger_ball_is_described_as_a_network_trained_at_that_radius_would():
+    """``radius`` replaces the trained 2 m: the ball query's radius and the offsets' scale."""
+    model = _trained_like(FeatNet())
+    wide = copy.deepcopy(model)
+    wide.config = replace(model.config, radius=4.0)
+    pts = _cloud(4000, seed=9, scale=4.0)[0]
+    centers = pts[:100]
+    orientation = infer(model, pts, centers, describe=False)['orientation']
+    at_4m = infer(model, pts, centers, orientation=orientation, radius=4.0)
+    as_trained = infer(wide, pts, centers, orientation=orientation)
+    torch.testing.assert_close(at_4m['descriptor'], as_trained['descriptor'])
+    at_2m = infer(model, pts, centers, orientation=orientation)
+    assert (at_4m['descriptor'] - at_2m['descriptor']).abs().max() > 1e-2
 
 
 def test_infer_in_bf16_stays_close_to_fp32():

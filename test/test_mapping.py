@@ -181,6 +181,10 @@ def test_a_second_pass_localises_in_the_first_ones_map_and_recovers_from_a_kidna
         good.append(error is not None and error.rte_m <= 0.3 and error.rre_deg <= 1.0)
     assert good[0] and np.mean(good) >= 0.9
     assert all(good[21:25])  # found again within one scan of the kidnap
+    described_otherwise = np.tile(second_pass['descriptor'][0], 2)  # twice the map's width
+    width = localiser.map.descriptor_dim
+    with pytest.raises(MapError, match=f'descriptors are {2 * width}-D, the map.s {width}-D'):
+        localiser.localise(second_pass['xyz'][0], described_otherwise)
     with pytest.raises(MapError, match='empty map'):
         Localiser(KeypointMap())
 
@@ -206,6 +210,10 @@ def test_skd_map_builds_prints_and_localises_a_recording(tmp_path, capsys):
     assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(tmp_path / 'x'),
                          '--describe-samples', '64', '--no-progress']) == 2  # fmt: skip
     assert 'described with 128 samples' in capsys.readouterr().err
+    assert 'describe_radii: 2 4' in printed
+    assert skd_map.main(['localise', str(map_path), str(drive), '--out', str(tmp_path / 'x'),
+                         '--describe-radii', '2', '--no-progress']) == 2  # fmt: skip
+    assert 'described with balls of radii 2 4 m' in capsys.readouterr().err
     shipped = descriptor_id(Pipeline(PipelineConfig()).descriptor_weights)
     assert f'descriptor:   {shipped}' in printed
     other = tmp_path / 'other.pt'  # another descriptor network

@@ -51,6 +51,12 @@ def _scene(n: int = 6000, seed: int = 0) -> np.ndarray:
         ('max_points', 0),
         ('num_candidates', True),
         ('describe_samples', 0),
+        ('describe_radii', ()),
+        ('describe_radii', (2.0, 2.0)),
+        ('describe_radii', (0.0,)),
+        ('describe_radii', (2.0, float('nan'))),
+        ('describe_radii', (2.0, 4.0, 6.0, 8.0, 10.0)),
+        ('describe_radii', [2.0]),
         ('seed', -1),
         ('device', 'tpu'),
         ('precision', 'fp16'),
@@ -75,6 +81,7 @@ def test_from_dict_for_yaml_and_ros_parameters():
     assert config.detector == 'random' and config.voxel_size == 1.0
     assert isinstance(config.voxel_size, float) and config.featnet_weights is None
     assert config.skd_weights is None
+    assert PipelineConfig.from_dict({'describe_radii': [2, 4.5]}).describe_radii == (2.0, 4.5)
     with pytest.raises(ConfigError, match='unknown pipeline parameter.*voxel'):
         PipelineConfig.from_dict({'voxel': 0.2})
 
@@ -133,7 +140,7 @@ def test_pipeline_outputs_and_index_into_the_input(untrained_weights, detector):
     result = pipeline.run(np.c_[points, np.ones(len(points), np.float32)])  # extra column ok
     assert isinstance(result, Keypoints) and len(result) == 50
     assert result.xyz.dtype == np.float32 and result.xyz.shape == (50, 3)
-    assert result.descriptor.shape == (50, 32) and result.descriptor.dtype == np.float32
+    assert result.descriptor.shape == (50, 64) and result.descriptor.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(result.descriptor, axis=1), 1.0, atol=1e-5)
     assert result.index.dtype == np.int64 and result.index.max() < len(points) - 5
     # Each keypoint is a 0.2 m voxel average; its input row lies in the same voxel.
@@ -169,25 +176,47 @@ def test_pipeline_tiny_or_empty_input_never_raises(untrained_weights, detector, 
     points = np.random.default_rng(0).uniform(-3, 3, (count, 3)).astype(np.float32)
     result = pipeline.run(points)
     assert len(result) <= count
-    assert result.descriptor.shape == (len(result), 32) and result.xyz.shape == (len(result), 3)
+    assert result.descriptor.shape == (len(result), 64) and result.xyz.shape == (len(result), 3)
     assert len(pipeline.run(np.full((3, 3), np.nan, np.float32))) == 0
 
 
-@pytest.mark.parametrize('describe_samples', [64, 128])
+@pytest.mark.parametrize(
+    ('describe_samples', 'describe_radii'), [(64, (2.0,)), (128, (2.0,)), (128, (2.0, 4.0))]
+)
 @pytest.mark.parametrize('detector', ['random', 'featnet', 'saliency', 'elf', 'skd'])
-def test_describe_at_matches_run(untrained_weights, detector, describe_samples):
+def test_describe_at_matches_run(untrained_weights, detector, describe_samples, describe_radii):
     """What detectors hand on (orientation, saliency pass) equals a fresh forward.
 
-    At a sample count other than the network's 64 the descriptors are computed again from that
-    count, the orientation still from the network's 64.
+    At a sample count other than the network's 64, or at other balls than its 2 m, the
+    descriptors are computed again, the orientation still from the network's 64 in 2 m.
     """
     pipeline = Pipeline(PipelineConfig(detector=detector, featnet_weights=untrained_weights,
                                        num_keypoints=20, num_candidates=600,
-                                       describe_samples=describe_samples))  # fmt: skip
+                                       describe_samples=describe_samples,
+                                       describe_radii=describe_radii))  # fmt: skip
     points = _scene(40_000)  # > 128 points in most 2 m balls: the sample counts differ
     result = pipeline.run(points)
     np.testing.assert_allclose(pipeline.describe_at(points, result.xyz), result.descriptor,
                                atol=1e-5)  # fmt: skip
+
+
+def test_each_ball_radius_adds_its_own_part_of_the_descriptor(untrained_weights):
+    """(2, 4): the 2 m descriptor and the 4 m one, each unit, side by side, scaled to unit."""
+    points = _scene(40_000)
+    runs = {
+        radii: Pipeline(
+            PipelineConfig(detector='random', featnet_weights=untrained_weights,
+                           num_keypoints=20, describe_radii=radii)
+        ).run(points)
+        for radii in ((2.0,), (4.0,), (2.0, 4.0))
+    }  # fmt: skip
+    both = runs[2.0, 4.0].descriptor
+    assert both.shape == (20, 64)
+    np.testing.assert_allclose(np.linalg.norm(both, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(runs[2.0,].index, runs[2.0, 4.0].index)
+    np.testing.assert_allclose(both[:, :32] * 2**0.5, runs[2.0,].descriptor, atol=1e-5)
+    np.testing.assert_allclose(both[:, 32:] * 2**0.5, runs[4.0,].descriptor, atol=1e-5)
+    assert np.abs(runs[2.0,].descriptor - runs[4.0,].descriptor).max() > 0.01  # rounding: 1e-6
 
 
 @pytest.mark.parametrize('detector', ['random', 'featnet', 'skd'])

@@ -128,7 +128,7 @@ def test_keypoint_bag_has_clouds_and_the_node_layout(sim_bag, sim_run):
         xyz, score, descriptor = descriptors_from_cloud(raw.deserialize(data, connection.msgtype))
     with open_dataset(sim_bag) as original:
         assert stamps == [scan.stamp_ns for scan in original]  # header stamps, every scan
-    assert xyz.shape == (64, 3) and score.shape == (64,) and descriptor.shape == (64, 32)
+    assert xyz.shape == (64, 3) and score.shape == (64,) and descriptor.shape == (64, 64)
     np.testing.assert_allclose(np.linalg.norm(descriptor, axis=1), 1.0, atol=1e-5)
     with open_dataset(bag, topic='/skd/keypoints') as keypoints:
         assert set(next(iter(keypoints)).fields) == {'score'}

@@ -80,7 +80,16 @@ class Localiser:
         self._velocity = np.eye(4)  # last motion between two consecutive fixes
 
     def localise(self, xyz: np.ndarray, descriptor: np.ndarray) -> Fix:
-        """Place one scan's keypoints ``xyz`` (K, 3), ``descriptor`` (K, D) in the map."""
+        """Place one scan's keypoints ``xyz`` (K, 3), ``descriptor`` (K, D) in the map.
+
+        Raises ``MapError`` when D is not the map's: the scan was described otherwise (another
+        ``describe_radii``) than the map, and no match between them would mean anything.
+        """
+        if len(descriptor) and descriptor.shape[1] != self.map.descriptor_dim:
+            raise MapError(
+                f"the scan's descriptors are {descriptor.shape[1]}-D, the map's "
+                f'{self.map.descriptor_dim}-D: describe as the map was built (describe_radii)'
+            )
         scan = Keyframe(0, '', np.eye(4), xyz, np.zeros(len(xyz)), descriptor)
         fix = None
         if self._last is not None and self.config.track_keyframes > 0:

@@ -72,6 +72,31 @@ def _scans(recording: Recording, progress: bool, desc: str):
             yield scan, (None if poses is None else np.asarray(poses[n]))
 
 
+def radii_text(radii: tuple[float, ...]) -> str:
+    """Return ``describe_radii`` as a map records it and the command line takes it: '2 4'."""
+    return ' '.join(f'{r:g}' for r in radii)
+
+
+def require_description(keypoint_map: KeypointMap, pipeline: PipelineConfig) -> None:
+    """Raise ``MapError`` unless this run describes as the map's builder did.
+
+    Samples per ball and ball radii; a map that records no radii was described at 2 m, the
+    only radius before ``describe_radii``.
+    """
+    settings = (  # (info key, how the message says the value, ours, if the map has none)
+        ('describe_samples', '{} samples per ball', str(pipeline.describe_samples), None),
+        ('describe_radii', 'balls of radii {} m', radii_text(pipeline.describe_radii), '2'),
+    )
+    for key, says, ours, unrecorded in settings:
+        built = keypoint_map.info.get(key, unrecorded or ours)
+        if built != ours:
+            raise MapError(
+                f'the map was described with {says.format(built)}, this run with '
+                f'{says.format(ours)}: their descriptors do not match; localise with '
+                f'--{key.replace("_", "-")} {built}'
+            )
+
+
 def build_map(
     recording: Recording, config: BuildConfig, use_poses: bool, progress: bool = True
 ) -> tuple[Mapper, dict]:
@@ -89,6 +114,7 @@ def build_map(
         'detector': config.pipeline.detector,
         'num_keypoints': str(config.num_keypoints),
         'describe_samples': str(config.pipeline.describe_samples),
+        'describe_radii': radii_text(config.pipeline.describe_radii),
         'descriptor': descriptor_id(pipeline.descriptor_weights),
         'poses': 'given' if use_poses else 'odometry + loop closure',
         'source': str(recording.path),
@@ -183,11 +209,7 @@ def localise_recording(
     recognition ranks first (every scan searched globally: it has no tracking), the fix the
     valid one with the most final inliers.
     """
-    built = keypoint_map.info.get('describe_samples', str(config.pipeline.describe_samples))
-    if built != str(config.pipeline.describe_samples):
-        raise MapError(f'the map was described with {built} samples per ball, this run with '
-                       f'{config.pipeline.describe_samples}: their descriptors do not match; '
-                       f'localise with --describe-samples {built}')  # fmt: skip
+    require_description(keypoint_map, config.pipeline)
     pipeline = Pipeline(config.pipeline)
     weights = str(pipeline.descriptor_weights)
     fix = 'localise with --descriptor-weights'

@@ -31,6 +31,7 @@ def infer(
     describe: bool = True,
     orientation: torch.Tensor | None = None,
     num_samples: int | None = None,
+    radius: float | None = None,
 ) -> dict:
     """``net``'s eval-mode ``forward`` plus the centre saliency, in cache-sized blocks.
 
@@ -46,6 +47,8 @@ def infer(
     ``num_samples``: points per ball of the description branch, the network's trained
     ``config.num_samples`` if None; the detection branch always takes the trained count (the
     first of the ball's points in the ball query's order, as a query of that count returns).
+    ``radius``: the balls' radius in metres, the trained ``config.radius`` if None; offsets are
+    divided by it, so the network sees a larger ball as a coarser copy of the trained one.
     """
     if net.training:
         raise RuntimeError('infer is eval-mode only; train with FeatNet.detect/describe')
@@ -61,12 +64,13 @@ def infer(
     detect_samples = net.config.num_samples
     describe_samples = detect_samples if num_samples is None else num_samples
     samples = max(detect_samples, describe_samples)
-    idx = ball_query(points[None], centers[None], net.config.radius, samples)[0]
+    radius = net.config.radius if radius is None else radius
+    idx = ball_query(points[None], centers[None], radius, samples)[0]
     weights = _EvalWeights(net, dtype or points.dtype)
     for s in range(0, m, EVAL_BLOCK_CENTERS):
         part = slice(s, s + EVAL_BLOCK_CENTERS)
         near = points.index_select(0, idx[part].reshape(-1)).reshape(*idx[part].shape, 3)
-        offsets = (near - centers[part].unsqueeze(1)) / net.config.radius
+        offsets = (near - centers[part].unsqueeze(1)) / radius
         if orientation is None:
             attention, frame = _detect_block(weights, offsets[:, :detect_samples])
         else:
@@ -78,7 +82,7 @@ def infer(
             )
             out['descriptor'][part] = descriptor
             for layer, grad in grads.items():
-                out['center_grad'][layer][part] = grad / net.config.radius
+                out['center_grad'][layer][part] = grad / radius
     return out
 
 
@@ -107,7 +111,6 @@ class _EvalWeights:
         self.concat = (w[:, :c].contiguous(), w[:, c:].contiguous(), b)
         self.desc_rest = [folded(layer, dtype) for layer in net.desc_mlp2[1:]]
         self.desc_out = folded(net.desc_out)
-        self.radius = net.config.radius
         if len(self.det_hidden) < 1:
             raise ValueError('infer needs at least two detect_mlp1 layers')
 

@@ -74,8 +74,12 @@ _DEFAULTS = PipelineConfig()
 def _pipeline(
     name: str, description: str, bounds: tuple[float, float] | None = None
 ) -> ParameterSpec:
-    """Return a PipelineConfig field's parameter; its default ('' for the shipped weights)."""
+    """Return a PipelineConfig field's parameter; its default ('' for the shipped weights).
+
+    A tuple default is declared as a list, the form YAML and ``ros2 param`` give it.
+    """
     value = getattr(_DEFAULTS, name)
+    value = list(value) if isinstance(value, tuple) else value
     return ParameterSpec('' if value is None else value, description, range=bounds)
 
 
@@ -121,7 +125,11 @@ PIPELINE_PARAMETERS = {
         'num_candidates', 'candidate points scored per scan', (1, 10_000_000)
     ),
     'describe_samples': _pipeline(
-        'describe_samples', 'points per 2 m ball of each output descriptor', (1, 4096)
+        'describe_samples', 'points per ball of each output descriptor', (1, 4096)
+    ),
+    'describe_radii': _pipeline(
+        'describe_radii',
+        'ball radii of the output descriptor in metres: one 32-D part per radius, concatenated',
     ),
     'device': _pipeline('device', "torch device: 'cpu' or 'cuda'"),
     'precision': _pipeline(
