@@ -17,7 +17,7 @@
 # The default detector (skd_fast), K = 512, the protocol's RANSAC. The options go to skd_replay
 # (through scripts/wide_validation.sh for the wide sets), skd_odometry_eval and skd_map alike. The
 # simulated sets are made once under SETS (default runs/validation) and reused. Prints
-# scripts/validation_summary.py's table. 14-15 min on 2 cores.
+# scripts/validation_summary.py's table. 22 min on 2 cores.
 # No evaluation data (kitti00, kitti00_wide) is read.
 set -euo pipefail
 cd "$(dirname "$0")/.."
