@@ -285,14 +285,14 @@ def load_config(run: Path) -> ReplayConfig:
     try:
         values = yaml.safe_load(path.read_text())
         evaluation = dict(values.pop('evaluation'))
-        evaluation['pipeline'] = PipelineConfig(**evaluation['pipeline'])
+        evaluation['pipeline'] = PipelineConfig.from_dict(evaluation['pipeline'])
         evaluation['ransac'] = RansacConfig(**evaluation['ransac'])
         evaluation['acceptance'] = AcceptanceConfig(**evaluation['acceptance'])
         for name in ('methods', 'num_keypoints'):
             evaluation[name] = tuple(evaluation[name])
         values['references'] = tuple(values.get('references', ()))
         return ReplayConfig(**values, evaluation=EvaluationConfig(**evaluation)).validate()
-    except (TypeError, KeyError, AttributeError, yaml.YAMLError) as err:
+    except (TypeError, KeyError, AttributeError, ConfigError, yaml.YAMLError) as err:
         raise ReplayError(f'{path}: unreadable replay config ({err})') from None
 
 

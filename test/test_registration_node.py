@@ -14,6 +14,7 @@ import pytest
 from skd_ros.cloud import create_cloud, points_from_xyz
 from skd_ros.nodes.messages import descriptors_cloud, descriptors_from_cloud
 from skd_ros.nodes.odometry import OdometryChain, OdometryConfig, OdometryConfigError
+from skd_ros.pipeline import PipelineConfig
 from skd_ros.registration import pose_errors
 
 rng = np.random.default_rng(0)
@@ -36,9 +37,9 @@ def observe(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return local.astype(np.float32), DESCRIPTORS
 
 
-def garbage() -> tuple[np.ndarray, np.ndarray]:
+def garbage(width: int = 32) -> tuple[np.ndarray, np.ndarray]:
     noise = np.random.default_rng(7)
-    descriptor = noise.normal(size=(300, 32))
+    descriptor = noise.normal(size=(300, width))
     return noise.uniform(-30, 30, (300, 3)), descriptor / np.linalg.norm(descriptor, axis=1)[
         :, None
     ]
@@ -53,6 +54,20 @@ def test_chain_recovers_exact_motion():
         step = chain.step(*observe(pose))
         assert step.ok
         np.testing.assert_allclose(step.pose, pose, atol=1e-5)
+
+
+def test_descriptors_of_another_width_re_anchor_the_chain_at_once():
+    """A detector that starts describing otherwise (describe_radii) does not stall the chain."""
+    chain = OdometryChain(OdometryConfig())
+    for pose in POSES[:3]:
+        assert chain.step(*observe(pose)).ok
+    xyz, descriptor = observe(POSES[3])
+    wider = np.tile(descriptor, 2) / np.sqrt(2)  # the same scan, 64-D
+    step = chain.step(xyz, wider)
+    assert not step.ok and 'changed from 32-D to 64-D' in step.status
+    assert 're-anchored at this scan' in step.status
+    following = chain.step(*[observe(POSES[4])[0], wider])
+    assert following.ok, following.status
 
 
 def test_inliers_on_one_source_point_count_once():
@@ -327,7 +342,7 @@ def test_odometry_follows_the_simulated_drive(graph):
     assert '/tf disabled' in ros.read_log('registration')
 
     # A cloud that cannot register: warned, predicted by constant velocity, chain intact.
-    xyz, descriptor = garbage()
+    xyz, descriptor = garbage(width=32 * len(PipelineConfig().describe_radii))  # the detector's
     header = Header(stamp=Time(sec=80, nanosec=0), frame_id='lidar')
     graph['descriptors'].publish(
         descriptors_cloud(header, xyz, np.zeros(len(xyz), np.float32), descriptor)

@@ -149,6 +149,12 @@ class OdometryChain:
             self._pose, self._previous_ok = np.eye(4), True
             return Step(np.eye(4), np.eye(4), True, 'first scan: the origin of odom')
         reference = self._reference
+        if reference.descriptor.shape[1] != descriptor.shape[1]:  # another describe_radii
+            status = (f'descriptors changed from {reference.descriptor.shape[1]}-D to '
+                      f'{descriptor.shape[1]}-D')  # fmt: skip
+            return self._fail(
+                previous, status, None, Frame(xyz, descriptor, cloud, previous), True
+            )
         result = register(
             xyz,
             descriptor,
@@ -177,18 +183,27 @@ class OdometryChain:
         return Step(pose, relative, True, status, result, fitness)
 
     def _fail(
-        self, previous: np.ndarray, status: str, result: RegistrationResult, scan: Frame
+        self,
+        previous: np.ndarray,
+        status: str,
+        result: RegistrationResult | None,
+        scan: Frame,
+        reanchor: bool = False,
     ) -> Step:
-        """Predict the pose of a scan that failed to register; re-anchor after too many."""
+        """Predict the pose of a scan that failed to register; re-anchor after too many.
+
+        ``reanchor``: at once (the reference cannot be matched at all).
+        """
         self._failures += 1
         failures = self._failures
         hold = self.config.on_failure == 'hold'
         predicted = previous if hold else previous @ self._velocity
         status = f'failed ({status}); pose predicted by {self.config.on_failure}'
-        if failures >= self.config.max_failures:
+        if reanchor or failures >= self.config.max_failures:
             scan.pose = predicted
             self._reference, self._failures = scan, 0
-            status += f'; {failures} failures in a row: re-anchored at this scan'
+            status += '; re-anchored at this scan' if reanchor else (
+                f'; {failures} failures in a row: re-anchored at this scan')  # fmt: skip
         self._pose, self._previous_ok = predicted, False
         relative = np.linalg.inv(previous) @ predicted
         return Step(predicted, relative, False, status, result, failures=failures)
