@@ -200,7 +200,10 @@ def test_skd_map_builds_prints_and_localises_a_recording(tmp_path, capsys):
                           '--sensor', 'vlp16', '--world', 'construction', '--rig', 'handheld',
                           '--world-seed', '27101', '--rate-hz', '1', '--pose-frame', 'world',
                           ]) == 0  # fmt: skip
-    map_path = tmp_path / 'drive.mcap'
+    assert skd_map.main(['build', str(drive), '--out', str(tmp_path / 'drive.bag'),
+                         '--no-progress']) == 2  # fmt: skip
+    assert 'a map file is .mcap' in capsys.readouterr().err
+    map_path = tmp_path / 'maps' / 'drive.mcap'  # its folder is made
     assert skd_map.main(['build', str(drive), '--use-poses', '--out', str(map_path),
                          '--no-progress']) == 0  # fmt: skip
     assert skd_map.main(['info', str(map_path)]) == 0

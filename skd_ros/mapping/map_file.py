@@ -66,11 +66,18 @@ def require_descriptor(keypoint_map: KeypointMap, weights: str, fix: str) -> Non
                        f"{fix} naming the map's network")  # fmt: skip
 
 
-def save_map(keypoint_map: KeypointMap, path: str | Path) -> Path:
-    """Write ``keypoint_map`` to ``path`` (.mcap), atomically: a crash leaves no half file."""
+def check_map_path(path: str | Path) -> Path:
+    """Return ``path`` as a Path if it can name a map file (.mcap); raise ``MapError`` if not."""
     path = Path(path)
     if path.suffix != '.mcap':
         raise MapError(f'{path}: a map file is .mcap')
+    return path
+
+
+def save_map(keypoint_map: KeypointMap, path: str | Path) -> Path:
+    """Write ``keypoint_map`` to ``path`` (.mcap), atomically: a crash leaves no half file."""
+    path = check_map_path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f'.{path.name}.tmp')
     with tmp.open('wb') as stream:
         writer = Writer(stream)

@@ -24,7 +24,7 @@ from skd_ros.datasets import DatasetError
 from skd_ros.detectors import UnknownDetectorError
 from skd_ros.evaluation import add_pipeline_arguments, pipeline_from
 from skd_ros.mapping.keyframes import MapError
-from skd_ros.mapping.map_file import load_map, save_map
+from skd_ros.mapping.map_file import check_map_path, load_map, save_map
 from skd_ros.mapping.mapper import MapperConfig
 from skd_ros.mapping.offline import (
     BuildConfig,
@@ -95,6 +95,7 @@ def _run(args: argparse.Namespace) -> int:
     pipeline = pipeline_from(args, detector=args.detector)
     pipeline.validate()
     if args.command == 'build':
+        out = check_map_path(args.out)  # before the build, which may take minutes
         mapper = MapperConfig(
             keyframe_distance_m=args.keyframe_distance,
             keyframe_angle_deg=args.keyframe_angle,
@@ -103,7 +104,7 @@ def _run(args: argparse.Namespace) -> int:
         config = BuildConfig(args.num_keypoints, pipeline, mapper=mapper, map_frame=args.map_frame)
         use_poses = bool(args.use_poses or args.poses or args.gt_topic)
         built, summary = build_map(_recording(args), config, use_poses, not args.no_progress)
-        path = save_map(built.map, Path(args.out))
+        path = save_map(built.map, out)
         print(describe_map(built.map))
         print(f'{PROG}: {summary["scans"]} scans -> {summary["keyframes"]} keyframes, '
               f'{summary["loops"]} loops, {summary["seconds"]:.0f} s; wrote {path}')  # fmt: skip
