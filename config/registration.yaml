@@ -12,11 +12,11 @@ skd_registration:
     max_iterations: 10000
     seed: 0
     solver: ransac              # ransac | kiss_matcher (KISS-Matcher's pruning + GNC-TLS solver)
-    mutual: false               # mutual nearest-neighbour descriptor matches only
+    mutual: true                # mutual nearest-neighbour matches only (false: the protocol's)
     # failure policy
-    min_inliers: 10             # fewer distinct inliers: failed registration
+    min_inliers: 14             # fewer distinct inliers: failed registration
     min_inlier_ratio: 0.02      # lower inlier ratio: failed registration
-    min_keypoint_overlap: 0.15  # fewer keypoints within 0.5 m of reference keypoints: failed
+    min_keypoint_overlap: 0.2   # fewer keypoints within 0.5 m of reference keypoints: failed
     min_cloud_overlap: 0.1      # icp_refine: fewer voxels within 0.3 m of the reference: failed
     on_failure: constant_velocity  # hold | constant_velocity (pose predicted for a failed scan)
     max_failures: 3             # re-anchor the reference after this many failures in a row

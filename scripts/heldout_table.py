@@ -3,7 +3,9 @@
     .venv/bin/python scripts/heldout_table.py NAME=RUN_DIR [NAME=RUN_DIR ...]
 
 RUN_DIR: a folder ``skd_replay --out`` wrote (``results.json``; ``latest`` links work). One row
-per detector + descriptor and KISS-Matcher: registration success, RTE / RRE over successes,
+per detector + descriptor and KISS-Matcher: registration success (the protocol's; then the
+product's, on its mutual matches, and how many poses its acceptance rule let through wrong /
+flipped), RTE / RRE over the protocol's successes,
 matching score @1 m and repeatability @0.5 m at K = 512, and, for every ``X`` with an
 ``X+fpfh`` row, the matching score of the 3DFeat-Net descriptor over FPFH's at X's keypoints.
 """
@@ -25,6 +27,15 @@ def _registration(reg: dict) -> str:
     return cells + '- | -'
 
 
+def _product(result: dict) -> str:
+    """``n/N, wrong w, flipped f``: the product's registered pairs and its wrong accepted poses."""
+    accepted = result.get('accepted', {})
+    if 'registered' not in accepted:
+        return '-'
+    return (f'{accepted["registered"]}/{accepted["pairs"]}, wrong {accepted["wrong"]}, '
+            f'flipped {accepted["flipped"]}')  # fmt: skip
+
+
 def rows(name: str, results: dict) -> list[str]:
     """Markdown rows of one run."""
     out = []
@@ -37,10 +48,13 @@ def rows(name: str, results: dict) -> list[str]:
             ratio = f'{result["matching_score_1m"] / max(fpfh, 1e-9):.2f}x'
         out.append(
             f'| {name} | {method} | {_registration(result["registration"])} | '
+            f'{_product(result)} | '
             f'{result["matching_score_1m"]:.3f} | {result["repeatability_0.5m"]:.3f} | {ratio} |'
         )
     for reference, result in (results.get('references') or {}).items():
-        out.append(f'| {name} | {reference} | {_registration(result["registration"])} | - | - | |')
+        out.append(
+            f'| {name} | {reference} | {_registration(result["registration"])} | - | - | - | |'
+        )
     return out
 
 
@@ -49,8 +63,9 @@ def main(argv: list[str]) -> int:
     if not argv or any('=' not in a for a in argv):
         print(__doc__, file=sys.stderr)
         return 2
-    print("| set | method | success | RTE (m) | RRE (deg) | MS@1m | rep@0.5m | MS / FPFH's |")
-    print('|---|---|---|---|---|---|---|---|')
+    print("| set | method | success | RTE (m) | RRE (deg) | product: registered, accepted wrong | "
+          "MS@1m | rep@0.5m | MS / FPFH's |")  # fmt: skip
+    print('|---|---|---|---|---|---|---|---|---|')
     for arg in argv:
         name, run = arg.split('=', 1)
         path = Path(run) / 'results.json'

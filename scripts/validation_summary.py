@@ -2,7 +2,8 @@
 
     python scripts/validation_summary.py OUT [OUT ...]
 
-Wide and close: registered pairs and the mean over sets of MS@1m (each set weighs the same),
+Wide and close: pairs the product registers (its mutual matches; the protocol's count in
+brackets) and the mean over sets of MS@1m (each set weighs the same),
 from each set's latest ``skd_replay`` run (its one detector at its one K; a wide seed's runs lie
 in ``wide_sN/replay/``, ``scripts/wide_validation.sh``'s layout); the walk: loops,
 wrong loops, loop recall, ATE of the odometry alone and with the loops; the relocalisation:
@@ -15,30 +16,37 @@ import json
 import sys
 from pathlib import Path
 
+Row = tuple[int, int, int, float]  # product registered, protocol registered, pairs, MS@1m
 
-def replay_row(run: Path) -> tuple[int, int, float]:
-    """Return (registered, pairs, MS@1m) of an ``skd_replay`` run (its one detector, one K)."""
+
+def replay_row(run: Path) -> Row:
+    """Return the ``Row`` of an ``skd_replay`` run (its one detector, one K).
+
+    Runs from before the product's own matching count the protocol's poses for both.
+    """
     detectors = json.loads((run / 'latest' / 'results.json').read_text())['detectors']
     (by_k,) = detectors.values()
     (row,) = by_k.values()
     registration = row['registration']
-    return registration['successes'], registration['pairs'], row['matching_score_1m']
+    product = row['accepted'].get('registered', registration['successes'])
+    return product, registration['successes'], registration['pairs'], row['matching_score_1m']
 
 
-def split_rows(folder: Path) -> dict[str, tuple[int, int, float]]:
+def split_rows(folder: Path) -> dict[str, Row]:
     """Return each set's ``replay_row`` of a split's folder, by set name."""
     return {d.name: replay_row(d) for d in sorted(folder.iterdir()) if d.is_dir()}
 
 
-def total(rows: dict[str, tuple[int, int, float]]) -> str:
-    """Return 'registered of pairs, mean MS@1m' (each set and seed weighing the same)."""
-    ok, pairs = sum(r[0] for r in rows.values()), sum(r[1] for r in rows.values())
-    return f'{ok} of {pairs}, {sum(r[2] for r in rows.values()) / len(rows):.4f}'
+def total(rows: dict[str, Row]) -> str:
+    """Return 'registered (protocol) of pairs, mean MS@1m' (each set, seed weighing the same)."""
+    product, protocol = sum(r[0] for r in rows.values()), sum(r[1] for r in rows.values())
+    pairs = sum(r[2] for r in rows.values())
+    return f'{product} ({protocol}) of {pairs}, {sum(r[3] for r in rows.values()) / len(rows):.4f}'
 
 
-def per_set(rows: dict[str, tuple[int, int, float]]) -> str:
-    """Return 'name registered/MS@1m' per set."""
-    return ' '.join(f'{name[:10]}:{r[0]}/{r[2]:.3f}' for name, r in rows.items())
+def per_set(rows: dict[str, Row]) -> str:
+    """Return 'name registered(protocol)/MS@1m' per set."""
+    return ' '.join(f'{name[:10]}:{r[0]}({r[1]})/{r[3]:.3f}' for name, r in rows.items())
 
 
 def walk_summary(folder: Path) -> str:
@@ -68,7 +76,8 @@ def main(argv: list[str]) -> int:
     if not argv:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
-    print('| run | part | registered, mean MS@1m / the walk / relocalisation | per set |')
+    print('| run | part | registered (protocol), mean MS@1m / the walk / relocalisation | '
+          'per set |')  # fmt: skip
     print('|---|---|---|---|')
     for out in map(Path, argv):
         seeds = []

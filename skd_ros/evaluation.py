@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,7 @@ from skd_ros.metrics import (
     matching_curve,
     matching_errors,
     matching_score,
+    registration_success,
     registration_table,
     repeatability,
 )
@@ -46,6 +48,7 @@ from skd_ros.nn.featnet import PRECISIONS
 from skd_ros.nn.saliency import memoised
 from skd_ros.pipeline import ConfigError, Keypoints, Pipeline, PipelineConfig
 from skd_ros.registration import (
+    PRODUCT_MUTUAL,
     AcceptanceConfig,
     RansacConfig,
     accept,
@@ -75,6 +78,7 @@ class EvaluationConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)  # the product's rule
+    mutual: bool = PRODUCT_MUTUAL  # the product row's matching (the protocol's: every anchor)
     fpfh_radius: float = 2.0
     fpfh_max_nn: int = 100
     normal_radius: float = 1.0
@@ -243,6 +247,7 @@ def summarize(rows: Sequence[dict], config: EvaluationConfig, num_pairs: int) ->
         'pairs': num_pairs - len(skipped),
         'pairs_skipped': len(skipped),
         'skipped': {str(n): _skip_reason(rows, n) for n in skipped},
+        'product_matching': 'mutual' if config.mutual else 'nearest',
         'detectors': {},
     }
     for method in config.methods:
@@ -336,10 +341,14 @@ class _Worker:
         errors = matching_errors(
             target.xyz, target.descriptor, source.xyz, source.descriptor, source_cloud, transform
         )
-        reg = register(source.xyz, source.descriptor, target.xyz, target.descriptor, config.ransac)
+        solve = partial(register, source.xyz, source.descriptor, target.xyz, target.descriptor,
+                        config.ransac)  # fmt: skip
+        reg = solve(mutual=False)  # the protocol's row
         pose = pose_errors(reg.transform, transform)
+        product = solve(mutual=True) if config.mutual else reg  # what skd_registration does
+        product_pose = pose_errors(product.transform, transform)
         accepted, _ = accept(
-            reg, source.xyz, target.xyz, config.acceptance, source_cloud, target_cloud
+            product, source.xyz, target.xyz, config.acceptance, source_cloud, target_cloud
         )
         row = {
             'keypoints': [len(target), len(source)],
@@ -351,6 +360,8 @@ class _Worker:
             'rre_euler_deg': float(pose.rre_euler_deg),
             'iterations': int(reg.iterations),
             'inlier_ratio': float(reg.inlier_ratio),
+            'product_rte_m': float(product_pose.rte_m),
+            'product_rre_deg': float(product_pose.rre_deg),
             'accepted': accepted,
             'time_ms': {
                 'preprocess': source.timings_ms['preprocess'],
@@ -388,9 +399,7 @@ def _summarize_method(rows: Sequence[dict], icp: bool) -> dict:
             column['inlier_ratio'],
             rre_euler_deg=column['rre_euler_deg'],
         ),
-        'accepted': accepted_table(
-            column['rte_m'], column['rre_deg'], [r.get('accepted', True) for r in rows]
-        ),
+        'accepted': _product_table(rows),
         'time_ms': {s: _mean0([r['time_ms'][s] for r in rows]) for s in stages},
         'preprocess_ms': _mean0([r['time_ms']['preprocess'] for r in rows]),
         'per_pair': [{k: v for k, v in r.items() if k != 'matching_errors'} for r in rows],
@@ -405,6 +414,18 @@ def _summarize_method(rows: Sequence[dict], icp: bool) -> dict:
             rre_euler_deg=icp_column['icp_rre_euler_deg'],
         )
     return summary
+
+
+def _product_table(rows: Sequence[dict]) -> dict:
+    """Count the product's poses registered, and those its acceptance rule keeps.
+
+    Rows written before the product matched on its own carry the protocol's pose for both.
+    """
+    rte = np.array([r.get('product_rte_m', r['rte_m']) for r in rows], dtype=float)
+    rre = np.array([r.get('product_rre_deg', r['rre_deg']) for r in rows], dtype=float)
+    accepted = [r.get('accepted', True) for r in rows]
+    registered = int(registration_success(rte, rre).sum()) if len(rows) else 0
+    return accepted_table(rte, rre, accepted) | {'registered': registered}
 
 
 def _mean0(values: Sequence[float] | np.ndarray) -> float:

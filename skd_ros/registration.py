@@ -5,6 +5,12 @@ Two solvers turn descriptor matches into a transform (``register(..., solver=...
 GNC-TLS solver (``kiss_matcher.KISSMatcher.prune_and_solve``, PyPI ``kiss-matcher``) on the same
 matches, with KISS-Matcher's default 0.3 m noise scale (not tuned here).
 
+Matching (``match_descriptors``): each target keypoint's nearest source descriptor, as the
+protocol does; the product (``PRODUCT_MUTUAL``, the default of ``register`` and of
+``skd_registration``'s ``mutual``) keeps only the pairs that are each other's nearest
+neighbour: on the wide-baseline validation sets they register more pairs with fewer wrong
+poses accepted, and close pairs lose none (``docs/benchmarks.md``).
+
 Acceptance (``AcceptanceConfig``, ``accept``): whether a solved pose counts as found, the rule
 ``skd_registration`` and the product row of ``skd_replay`` apply (the protocol's table counts
 every pose and judges it against the ground truth only). A pose needs enough distinct inliers, a
@@ -40,6 +46,7 @@ from skd_ros.nn import kernels
 
 SAMPLE_SIZE = 3
 SOLVERS = ('ransac', 'kiss_matcher')
+PRODUCT_MUTUAL = True  # the product's matching; the protocol's evaluation matches every anchor
 KEYPOINT_OVERLAP_RADIUS_M = 0.5
 CLOUD_OVERLAP_VOXEL_M = 0.5
 CLOUD_OVERLAP_RADIUS_M = 0.3
@@ -76,9 +83,11 @@ class RansacConfig:
 class AcceptanceConfig:
     """When a solved pose counts as found (module docstring); the product's defaults."""
 
-    min_inliers: int = 10  # distinct source points among the inliers
+    # chosen on validation (the six wide sets at 3 seeds, mutual matches; docs/benchmarks.md):
+    # 14 / 0.2 accept 167 poses, none turned; 10 / 0.15 accepted 210, 11 of them turned
+    min_inliers: int = 14  # distinct source points among the inliers
     min_inlier_ratio: float = 0.02
-    min_keypoint_overlap: float = 0.15  # share of source keypoints within 0.5 m of a target one
+    min_keypoint_overlap: float = 0.2  # share of source keypoints within 0.5 m of a target one
     min_cloud_overlap: float = 0.1  # share of source cloud voxels within 0.3 m (clouds given)
 
     def validate(self) -> None:
@@ -373,13 +382,14 @@ def register(
     target_xyz: np.ndarray,
     target_descriptor: np.ndarray,
     config: RansacConfig | None = None,
-    mutual: bool = False,
+    mutual: bool = PRODUCT_MUTUAL,
     solver: str = 'ransac',
 ) -> RegistrationResult:
     """Match target keypoints to their nearest source descriptor, then solve source -> target.
 
     The anchors are the target's keypoints, as in the reference scripts (cloud 1 matched into
-    cloud 2); ``result.inliers`` indexes those matches in target order. ``solver``: one of
+    cloud 2); ``result.inliers`` indexes those matches in target order. ``mutual``: only mutual
+    nearest neighbours (the product's default; the protocol passes False). ``solver``: one of
     ``SOLVERS`` (module docstring); ``kiss_matcher`` uses only ``config.inlier_threshold``.
     """
     if solver not in SOLVERS:

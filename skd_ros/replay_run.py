@@ -288,6 +288,7 @@ def load_config(run: Path) -> ReplayConfig:
         evaluation['pipeline'] = PipelineConfig.from_dict(evaluation['pipeline'])
         evaluation['ransac'] = RansacConfig(**evaluation['ransac'])
         evaluation['acceptance'] = AcceptanceConfig(**evaluation['acceptance'])
+        evaluation.setdefault('mutual', False)  # runs from before the product's own matching
         for name in ('methods', 'num_keypoints'):
             evaluation[name] = tuple(evaluation[name])
         values['references'] = tuple(values.get('references', ()))

@@ -42,6 +42,12 @@ PAPER_TABLE = (
 )  # fmt: skip
 
 
+_MATCHING = {
+    'mutual': 'mutual nearest-neighbour descriptor matches',
+    'nearest': "every target keypoint's nearest descriptor (the protocol's matches)",
+}
+
+
 def registration_rows(results: dict) -> list[str]:
     """Markdown rows of our registration results in the paper's columns."""
     rows = []
@@ -73,9 +79,10 @@ def accepted_rows(results: dict) -> list[str]:
             if 'accepted' not in entry:
                 continue
             a = entry['accepted']
+            registered = f'{a["registered"]}/{a["pairs"]}' if 'registered' in a else '-'
             rows.append(
-                f'| {_label(method)} | {k} | {a["accepted"]}/{a["pairs"]} | {a["right"]} | '
-                f'{a["wrong"]} | {a["flipped"]} |'
+                f'| {_label(method)} | {k} | {registered} | {a["accepted"]}/{a["pairs"]} | '
+                f'{a["right"]} | {a["wrong"]} | {a["flipped"]} |'
             )
     return rows
 
@@ -109,13 +116,15 @@ def summary_markdown(results: dict, title: str = 'skd_replay results') -> str:
         '',
         "## The product's registration (what skd_registration would hand on)",
         '',
-        'The same poses, kept only where the acceptance rule of `skd_registration` accepts them '
-        '(distinct inliers, inlier ratio, keypoint overlap, and cloud overlap as with its '
-        '`icp_refine`: `skd_ros.registration.accept`); wrong: accepted but outside the success '
-        'bounds; flipped: accepted with RRE > 90 deg.',
+        f'RANSAC as above on {_MATCHING[results.get("product_matching", "nearest")]} '
+        "(`skd_registration`'s `mutual`); registered: within the success bounds; accepted: "
+        'kept by the acceptance rule of `skd_registration` (distinct inliers, inlier ratio, '
+        'keypoint overlap, and cloud overlap as with its `icp_refine`: '
+        '`skd_ros.registration.accept`); wrong: accepted but outside the success bounds; '
+        'flipped: accepted with RRE > 90 deg.',
         '',
-        '| detector + descriptor | K | accepted | right | wrong | flipped |',
-        '|---|---|---|---|---|---|',
+        '| detector + descriptor | K | registered | accepted | right | wrong | flipped |',
+        '|---|---|---|---|---|---|---|',
         *accepted_rows(results),
         '',
         '## Matching score and repeatability',

@@ -80,11 +80,14 @@ def test_inliers_on_one_source_point_count_once():
     near = descriptor[0] + 0.05 * rng.normal(size=(20, descriptor.shape[1]))
     near /= np.linalg.norm(near, axis=1, keepdims=True)
     reference = np.r_[xyz[:8], cluster], np.r_[descriptor[:8], near]
-    chain = OdometryChain(OdometryConfig(min_inliers=12))
+    chain = OdometryChain(OdometryConfig(min_inliers=12, mutual=False))  # mutual: one match each
     assert chain.step(*reference).ok  # the first scan anchors the chain
     step = chain.step(scan_xyz, scan_descriptor)
     assert step.result.num_inliers == 28 and step.result.distinct_inliers == 8
     assert not step.ok and '8 distinct inliers < min_inliers 12' in step.status
+    product = OdometryChain(OdometryConfig(min_inliers=12))  # the default: mutual matches
+    assert product.step(*reference).ok
+    assert product.step(scan_xyz, scan_descriptor).result.num_inliers == 8  # one per scan point
 
 
 def test_a_pose_that_moves_few_keypoints_onto_keypoints_is_refused():
@@ -97,7 +100,7 @@ def test_a_pose_that_moves_few_keypoints_onto_keypoints_is_refused():
     strict.step(*reference)
     step = strict.step(*scan)
     assert step.result.distinct_inliers >= 30
-    assert not step.ok and 'keypoint overlap 0.100 < min_keypoint_overlap 0.15' in step.status
+    assert not step.ok and 'keypoint overlap 0.100 < min_keypoint_overlap 0.2' in step.status
     loose = OdometryChain(OdometryConfig(min_keypoint_overlap=0.05))
     loose.step(*reference)
     assert loose.step(*scan).ok

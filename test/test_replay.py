@@ -88,8 +88,13 @@ def test_results_folder_has_the_documented_files_and_shape(sim_run):
     assert '| ours: drive | random + FPFH | 64 |' in (run / 'summary.md').read_text()
     accepted = entry['accepted']
     assert accepted['accepted'] == accepted['right'] + accepted['wrong'] <= accepted['pairs'] == 3
+    assert (
+        accepted['right'] <= accepted['registered'] <= 3
+        and results['product_matching'] == 'mutual'
+    )
     summary = (run / 'summary.md').read_text()
-    assert f'| random + 3DFeatNet | 64 | {accepted["accepted"]}/3 |' in summary
+    row = f'| random + 3DFeatNet | 64 | {accepted["registered"]}/3 | {accepted["accepted"]}/3 |'
+    assert row in summary and 'on mutual nearest-neighbour descriptor matches' in summary
     assert 'num_candidates: 1500' in (run / 'config.yaml').read_text()
 
 
@@ -109,12 +114,17 @@ def test_numbers_match_a_direct_call_of_the_metrics(sim_bag, sim_run):
                             source_cloud, transform)  # fmt: skip
         errors.append(e)
         reg = register(source.xyz, source.descriptor, target.xyz, target.descriptor,
-                       RansacConfig())  # fmt: skip
+                       RansacConfig(), mutual=False)  # the protocol's row  # fmt: skip
+        product = register(source.xyz, source.descriptor, target.xyz, target.descriptor,
+                           RansacConfig())  # skd_registration's matching  # fmt: skip
         assert rows[n]['repeatability_0.5m'] == pytest.approx(
             repeatability(target.xyz, source.xyz, transform)
         )
         assert rows[n]['rte_m'] == pytest.approx(pose_errors(reg.transform, transform).rte_m)
         assert rows[n]['iterations'] == reg.iterations
+        product_errors = pose_errors(product.transform, transform)
+        assert rows[n]['product_rte_m'] == pytest.approx(product_errors.rte_m)
+        assert rows[n]['product_rre_deg'] == pytest.approx(product_errors.rre_deg)
     assert results['matching_score_1m'] == pytest.approx(matching_score(np.concatenate(errors)))
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from skd_ros.mapping.keyframes import moved_beyond
 from skd_ros.nn.ops import voxel_downsample
 from skd_ros.registration import (
+    PRODUCT_MUTUAL,
     SOLVERS,
     AcceptanceConfig,
     RansacConfig,
@@ -55,7 +56,7 @@ class OdometryConfig:
 
     ransac: RansacConfig = field(default_factory=RansacConfig)
     solver: str = 'ransac'
-    mutual: bool = False
+    mutual: bool = PRODUCT_MUTUAL
     min_inliers: int = AcceptanceConfig.min_inliers
     min_inlier_ratio: float = AcceptanceConfig.min_inlier_ratio
     min_keypoint_overlap: float = AcceptanceConfig.min_keypoint_overlap

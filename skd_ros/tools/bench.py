@@ -10,7 +10,8 @@ ISS keypoints, Open3D FPFH of the preprocessed cloud at them, the same matching 
 ``fpfh`` (FPFH only, the classical Open3D global registration: voxel grid, normals, FPFH at
 every point, ``registration_ransac_based_on_feature_matching``); ``kiss-matcher`` (KISS-Matcher
 on the raw scans, voxel 0.3 m; the pair's wall and CPU time split in the proportions of its
-own stage timers). Stages: preprocess, detect, describe, match, RANSAC; the median of
+own stage timers). Stages: preprocess, detect, describe, match (the product's: mutual nearest
+neighbours), RANSAC; the median of
 ``--repeats`` runs after one warm-up (sweeps: one run each, in the warm process), wall and CPU time
 (``time.process_time``: the CPU may be shared; the load average is printed beside every timing).
 Each pipeline runs in its own subprocess, so its peak RSS (and CUDA peak) is its own. Scaling:
@@ -85,7 +86,7 @@ def make_runner(method: str, k: int, device: str) -> Callable[[np.ndarray, np.nd
     """Return a function (target, source points) -> {stage: (wall ms, cpu ms)}."""
     from skd_ros.evaluation import fpfh_features
     from skd_ros.pipeline import Pipeline, PipelineConfig
-    from skd_ros.registration import RansacConfig, match_descriptors, ransac
+    from skd_ros.registration import PRODUCT_MUTUAL, RansacConfig, match_descriptors, ransac
 
     if method == FPFH_ONLY:
         return _fpfh_only_runner()
@@ -118,7 +119,9 @@ def make_runner(method: str, k: int, device: str) -> Callable[[np.ndarray, np.nd
         t: dict = {}
         target_xyz, target_desc = keypoints(target, t)
         source_xyz, source_desc = keypoints(source, t)
-        matches, *ms = timed(lambda: match_descriptors(target_desc, source_desc))
+        matches, *ms = timed(
+            lambda: match_descriptors(target_desc, source_desc, mutual=PRODUCT_MUTUAL)
+        )
         _add(t, 'match', ms)
         _, *ms = timed(
             lambda: ransac(source_xyz[matches[:, 1]], target_xyz[matches[:, 0]], ransac_config)

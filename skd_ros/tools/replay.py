@@ -38,7 +38,7 @@ from skd_ros.evaluation import (
 )
 from skd_ros.kiss import KISS_MATCHER, evaluate_kiss_matcher
 from skd_ros.pipeline import ConfigError, PipelineConfig
-from skd_ros.registration import RansacConfig
+from skd_ros.registration import PRODUCT_MUTUAL, RansacConfig
 from skd_ros.replay_run import (
     FIELD_REFERENCES,
     Loaded,
@@ -87,6 +87,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--workers', type=int, default=1, help='threads over pairs')
     p.add_argument('--seed', type=int, default=0, help='pipeline, RANSAC and yaw seed')
     p.add_argument(
+        '--mutual',
+        action=argparse.BooleanOptionalAction,
+        default=PRODUCT_MUTUAL,
+        help="the product row's matching: mutual nearest neighbours (skd_registration's "
+        "default) or, --no-mutual, the protocol's",
+    )
+    p.add_argument(
         '--max-pairs',
         type=int,
         default=None,
@@ -120,6 +127,7 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         num_keypoints=num_keypoints,
         pipeline=pipeline_from(args, voxel_size=args.voxel_size, seed=args.seed),
         ransac=RansacConfig(seed=args.seed),
+        mutual=args.mutual,
         workers=args.workers,
     )
     return ReplayConfig(
