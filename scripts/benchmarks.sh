@@ -118,9 +118,8 @@ wide() {
   done
   # [wide-4]
   "$BIN/python" scripts/density_table.py | tee "$o/density.md"
-  # [wide-5a]
-  "$BIN/python" scripts/registration_defaults.py --sets "$o/default/sets" | tee "$o/registration.md"
-  # [wide-5b] the worlds of wide_validation.sh's simulated sets, 0.5-3 m apart
+  # [wide-5] registration settings: the wide sets, and the worlds of wide_validation.sh's
+  # simulated sets 0.5-3 m apart
   local spec name seed sensor world rig worlds
   mapfile -t worlds < <(grep -v '^#' scripts/validation_worlds.txt)
   for spec in "${worlds[@]}"; do
@@ -131,7 +130,7 @@ wide() {
     fi
   done
   "$BIN/python" scripts/registration_defaults.py --sets "$o/default/sets" --close "$o/close" \
-    --k 512 | tee "$o/registration_close.md"
+    | tee "$o/registration.md"
 }
 
 speed() {

@@ -1,15 +1,18 @@
-"""Which registration settings suit the default keypoints? A markdown table on stdout.
+"""Which registration settings suit the default keypoints? Markdown tables on stdout.
 
-    .venv/bin/python scripts/registration_defaults.py [--sets runs/wide/sets] [--k 512 1024]
-        [--close CLOSE]
+    .venv/bin/python scripts/registration_defaults.py [--sets runs/wide/sets] [--k 512]
+        [--seeds 0 1 2] [--close CLOSE]
 
 The six wide-baseline validation sets of ``scripts/wide_validation.sh`` (its four simulated
 pair sets under ``--sets``, made by that script, and the real ``balm_os0_handheld`` and
-``hilti_xt32_handheld`` at 1.5-30 m), random yaw (seed 0): the default pipeline's keypoints
-at each K, then ``skd_ros.registration.register`` as ``skd_registration`` calls it, per
-solver (RANSAC at seeds 0-2, KISS-Matcher's GNC-TLS) and with or without mutual matches, and
-its acceptance rule (``registration.accept``, keypoint checks only). Per row: pairs within
-the success bounds, poses accepted right / wrong / flipped (RRE > 90 deg), median solve time.
+``hilti_xt32_handheld`` at 1.5-30 m), random yaw; each seed draws the yaws, the pipeline's
+subsample and RANSAC's samples, as ``skd_replay --seed`` does. The default pipeline's keypoints
+at each K, then ``skd_ros.registration.register`` as ``skd_registration`` calls it, per solver
+(RANSAC, KISS-Matcher's GNC-TLS) with or without mutual matches, and the acceptance rule
+(``registration.accept``, keypoint checks only). Table 1, per solve: pairs within the success
+bounds (per seed and summed), poses accepted right / wrong / flipped (RRE > 90 deg) under the
+default rule, median solve time. Table 2, for the product's solve (``PRODUCT_MUTUAL``, RANSAC):
+the poses each acceptance rule (``min_inliers`` x ``min_keypoint_overlap``) lets through.
 ``--close``: the same for close pairs as well (the four simulated worlds at 0.5-3 m under
 CLOSE, each a ``skd_simulate --pairs 15 --pair-distance 0.5:3`` set of the same seed, sensor,
 world and rig; ``balm_os0_handheld`` at 0.3-1.5 m, 15 pairs; ``rs32_norlab`` consecutive).
@@ -18,6 +21,7 @@ world and rig; ``balm_os0_handheld`` at 0.3-1.5 m, 15 pairs; ``rs32_norlab`` con
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -26,7 +30,14 @@ import torch
 
 from skd_ros.metrics import accepted_table, registration_success
 from skd_ros.pipeline import Pipeline, PipelineConfig
-from skd_ros.registration import RansacConfig, accept, pose_errors, register
+from skd_ros.registration import (
+    PRODUCT_MUTUAL,
+    AcceptanceConfig,
+    RansacConfig,
+    accept,
+    pose_errors,
+    register,
+)
 from skd_ros.replay_run import ReplayConfig, build_pairs
 
 REAL = Path('../shared/data/real_sequences')
@@ -34,24 +45,21 @@ WORLDS = Path(__file__).with_name('validation_worlds.txt')  # the simulated sets
 SIMULATED = tuple(
     line.split()[0] for line in WORLDS.read_text().splitlines() if not line.startswith('#')
 )
-SOLVES = (  # (row name, solver, mutual, RANSAC seed)
-    ('RANSAC (seed 0)', 'ransac', False, 0),
-    ('RANSAC (seed 1)', 'ransac', False, 1),
-    ('RANSAC (seed 2)', 'ransac', False, 2),
-    ('RANSAC, mutual matches (seed 0)', 'ransac', True, 0),
-    ('RANSAC, mutual matches (seed 1)', 'ransac', True, 1),
-    ('RANSAC, mutual matches (seed 2)', 'ransac', True, 2),
-    ('KISS-Matcher solver', 'kiss_matcher', False, 0),
-    ('KISS-Matcher solver, mutual matches', 'kiss_matcher', True, 0),
+SOLVES = (  # (row name, solver, mutual)
+    ('RANSAC', 'ransac', False),
+    ('RANSAC, mutual matches', 'ransac', True),
+    ('KISS-Matcher solver', 'kiss_matcher', False),
+    ('KISS-Matcher solver, mutual matches', 'kiss_matcher', True),
 )
+MIN_INLIERS = (10, 14, 18)
+MIN_KEYPOINT_OVERLAP = (0.15, 0.2, 0.25)
 
 
 def validation_sets(sets: Path, close: bool = False) -> dict[str, ReplayConfig]:
     """Return the replay configs of the six sets: wide (``wide_validation.sh``) or close."""
-    yaw = {'random_yaw': True, 'yaw_seed': 0}
     configs = {
         f'sim_{name}': ReplayConfig(
-            str(sets / name), pairs_file=str(sets / name / 'pairs.txt'), **yaw
+            str(sets / name), pairs_file=str(sets / name / 'pairs.txt'), random_yaw=True
         )
         for name in SIMULATED
     }
@@ -63,10 +71,10 @@ def validation_sets(sets: Path, close: bool = False) -> dict[str, ReplayConfig]:
             poses_file=str(balm / 'poses.txt'),
             pair_mode='distance:0.3:1.5',
             max_pairs=15,
-            **yaw,
+            random_yaw=True,
         )
         configs['rs32'] = ReplayConfig(
-            str(rs32), poses_file=str(rs32 / 'poses.txt'), pair_mode='every:1', **yaw
+            str(rs32), poses_file=str(rs32 / 'poses.txt'), pair_mode='every:1', random_yaw=True
         )
     else:
         for name, folder, poses in (('balm', balm, 'poses.txt'),
@@ -76,67 +84,107 @@ def validation_sets(sets: Path, close: bool = False) -> dict[str, ReplayConfig]:
                 poses_file=str(folder / poses),
                 pair_mode='distance:1.5:30',
                 max_pairs=20,
-                **yaw,
+                random_yaw=True,
             )
     return {name: config.validate() for name, config in configs.items()}
 
 
-def keypoints(configs: dict[str, ReplayConfig], k: int) -> list[dict]:
-    """Return every pair's keypoints and descriptors from the default pipeline at ``k``."""
-    pipeline = Pipeline(PipelineConfig(num_keypoints=k))
+def keypoints(configs: dict[str, ReplayConfig], k: int, seed: int) -> list[dict]:
+    """Return every pair's keypoints from the default pipeline at ``k``, yaws of ``seed``."""
+    pipeline = Pipeline(PipelineConfig(num_keypoints=k, seed=seed))
     rows = []
     for config in configs.values():
-        for pair in build_pairs(config).pairs:
+        for pair in build_pairs(dataclasses.replace(config, yaw_seed=seed)).pairs:
             target, source = pipeline.run(pair.target), pipeline.run(pair.source)
             rows.append({'T': pair.T_target_source, 'target': target, 'source': source})
     return rows
 
 
-def solve_row(pairs: list[dict], solver: str, mutual: bool, seed: int) -> dict[str, float]:
-    """Return ``metrics.accepted_table``, the pairs registered and the median solve time."""
-    rte, rre, accepted, times = [], [], [], []
+def solve(pairs: list[dict], solver: str, mutual: bool, seed: int) -> list[dict]:
+    """Register every pair; per pair the result, its pose errors and the solve time."""
+    solved = []
     for pair in pairs:
         source, target = pair['source'], pair['target']
         start = time.perf_counter()
         result = register(source.xyz, source.descriptor, target.xyz, target.descriptor,
                           RansacConfig(seed=seed), mutual=mutual, solver=solver)  # fmt: skip
-        times.append(1000 * (time.perf_counter() - start))
+        ms = 1000 * (time.perf_counter() - start)
         errors = pose_errors(result.transform, pair['T'])
-        rte.append(errors.rte_m)
-        rre.append(errors.rre_deg)
-        accepted.append(accept(result, source.xyz, target.xyz)[0])
-    rte, rre = np.array(rte), np.array(rre)
-    return {
-        **accepted_table(rte, rre, accepted),
-        'success': int(registration_success(rte, rre).sum()),
-        'ms': float(np.median(times)),
-    }
+        solved.append({'pair': pair, 'result': result, 'errors': errors, 'ms': ms})
+    return solved
+
+
+def accepted(solved: list[dict], rule: AcceptanceConfig) -> dict[str, int]:
+    """``metrics.accepted_table`` of the solved pairs under ``rule``."""
+    rte = np.array([s['errors'].rte_m for s in solved])
+    rre = np.array([s['errors'].rre_deg for s in solved])
+    kept = [
+        accept(s['result'], s['pair']['source'].xyz, s['pair']['target'].xyz, rule)[0]
+        for s in solved
+    ]
+    return accepted_table(rte, rre, kept)
+
+
+def registered(solved: list[dict]) -> int:
+    """Pairs within the protocol's success bounds."""
+    rte = np.array([s['errors'].rte_m for s in solved])
+    rre = np.array([s['errors'].rre_deg for s in solved])
+    return int(registration_success(rte, rre).sum())
+
+
+def _counts(table: dict[str, int]) -> str:
+    return f'{table["right"]} / {table["wrong"]} / {table["flipped"]}'
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Print the table."""
+    """Print the tables."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--sets', type=Path, default=Path('runs/wide/sets'),
                     help="wide_validation.sh's OUT/sets")  # fmt: skip
-    ap.add_argument('--k', type=int, nargs='+', default=[512, 1024])
+    ap.add_argument('--k', type=int, nargs='+', default=[512])
+    ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2])
     ap.add_argument('--close', type=Path, help='the simulated close-pair sets (docstring)')
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     groups = {'wide': validation_sets(args.sets)}
     if args.close:
         groups['close'] = validation_sets(args.close, close=True)
-    print(
-        '| pairs | K | solve | registered | accepted: right / wrong / flipped | median solve ms |'
-    )
-    print('|---|---|---|---|---|---|')
+    seeds = ' / '.join(map(str, args.seeds))
+    solves, rules = [], []
     for group, configs in groups.items():
         for k in args.k:
-            pairs = keypoints(configs, k)
-            for name, solver, mutual, seed in SOLVES:
-                row = solve_row(pairs, solver, mutual, seed)
-                accepted = f'{row["right"]} / {row["wrong"]} / {row["flipped"]}'
-                print(f'| {group} | {k} | {name} | {row["success"]}/{len(pairs)} | {accepted} | '
-                      f'{row["ms"]:.0f} |', flush=True)  # fmt: skip
+            pairs = {seed: keypoints(configs, k, seed) for seed in args.seeds}
+            for name, solver, mutual in SOLVES:
+                solved = {seed: solve(pairs[seed], solver, mutual, seed) for seed in args.seeds}
+                pooled = [s for seed in args.seeds for s in solved[seed]]
+                per_seed = ' / '.join(str(registered(solved[seed])) for seed in args.seeds)
+                solves.append(
+                    f'| {group} | {k} | {name} | {per_seed} = {registered(pooled)} of '
+                    f'{len(pooled)} | {_counts(accepted(pooled, AcceptanceConfig()))} | '
+                    f'{np.median([s["ms"] for s in pooled]):.0f} |'
+                )
+                print(solves[-1], flush=True)
+                if solver == 'ransac' and mutual == PRODUCT_MUTUAL:
+                    for inliers in MIN_INLIERS:
+                        for overlap in MIN_KEYPOINT_OVERLAP:
+                            rule = AcceptanceConfig(
+                                min_inliers=inliers, min_keypoint_overlap=overlap
+                            )
+                            table = accepted(pooled, rule)
+                            rules.append(
+                                f'| {group} | {k} | {inliers} | {overlap} | '
+                                f'{table["accepted"]} of {len(pooled)} | {_counts(table)} |'
+                            )
+    print(f'\n| pairs | K | solve | registered, seeds {seeds} | accepted (the default rule): '
+          'right / wrong / flipped | median solve ms |')  # fmt: skip
+    print('|---|---|---|---|---|---|')
+    print('\n'.join(solves))
+    matches = 'mutual matches' if PRODUCT_MUTUAL else "the protocol's matches"
+    print(f"\nThe product's solve (RANSAC on {matches}), seeds {seeds}, per acceptance rule:\n")
+    print('| pairs | K | min_inliers | min_keypoint_overlap | accepted | '
+          'right / wrong / flipped |')  # fmt: skip
+    print('|---|---|---|---|---|---|')
+    print('\n'.join(rules))
     return 0
 
 
