@@ -151,6 +151,12 @@ speed() {
         --describe-samples "$s" >"$o/pipeline_t2_passive_describe${s}_$i.json"
     done
   done
+  local r  # the 2 m ball alone against the default's 2 m and 4 m balls
+  for r in 2 "2 4"; do
+    # shellcheck disable=SC2086  # two radii are two arguments
+    OMP_WAIT_POLICY=PASSIVE "$BIN/python" scripts/bench_pipeline_run.py --threads 2 --runs 30 \
+      --describe-radii $r >"$o/pipeline_t2_passive_radii${r// /_}.json"
+  done
   kill "$vmstat"
   # [speed-2]
   "$BIN/skd_bench" --detectors skd_fast,iss --scaling none --repeats 5 \

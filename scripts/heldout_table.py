@@ -28,12 +28,12 @@ def _registration(reg: dict) -> str:
 
 
 def _product(result: dict) -> str:
-    """``n/N, wrong w, flipped f``: the product's registered pairs and its wrong accepted poses."""
+    """``n/N; r / w / f``: the product's registered pairs, its accepted right / wrong / flipped."""
     accepted = result.get('accepted', {})
     if 'registered' not in accepted:
         return '-'
-    return (f'{accepted["registered"]}/{accepted["pairs"]}, wrong {accepted["wrong"]}, '
-            f'flipped {accepted["flipped"]}')  # fmt: skip
+    return (f'{accepted["registered"]}/{accepted["pairs"]}; {accepted["right"]} / '
+            f'{accepted["wrong"]} / {accepted["flipped"]}')  # fmt: skip
 
 
 def rows(name: str, results: dict) -> list[str]:
@@ -63,7 +63,8 @@ def main(argv: list[str]) -> int:
     if not argv or any('=' not in a for a in argv):
         print(__doc__, file=sys.stderr)
         return 2
-    print("| set | method | success | RTE (m) | RRE (deg) | product: registered, accepted wrong | "
+    print("| set | method | success | RTE (m) | RRE (deg) | product: registered; accepted right / "
+          "wrong / flipped | "
           "MS@1m | rep@0.5m | MS / FPFH's |")  # fmt: skip
     print('|---|---|---|---|---|---|---|---|---|')
     for arg in argv:
