@@ -73,6 +73,9 @@ close() {
     # [close-6c]
     "$BIN/skd_replay" "$dir" "${c[@]}" --detectors skd_fast,skd_fast+fpfh --reference none \
       --out "$o/heldout/$name/default"
+    # [close-6d] the product's row beside skd and random keypoints
+    "$BIN/skd_replay" "$dir" "${c[@]}" --detectors skd_fast,skd,random --reference none \
+      --out "$o/heldout/$name/product"
   done
 }
 
