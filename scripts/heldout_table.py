@@ -4,8 +4,8 @@
 
 RUN_DIR: a folder ``skd_replay --out`` wrote (``results.json``; ``latest`` links work). One row
 per detector + descriptor and KISS-Matcher: registration success (the protocol's; then the
-product's, on its mutual matches, and how many poses its acceptance rule let through wrong /
-flipped), RTE / RRE over the protocol's successes,
+product's, on its mutual matches, and the poses its acceptance rule lets through: right /
+wrong / flipped), RTE / RRE over the protocol's successes,
 matching score @1 m and repeatability @0.5 m at K = 512, and, for every ``X`` with an
 ``X+fpfh`` row, the matching score of the 3DFeat-Net descriptor over FPFH's at X's keypoints.
 """

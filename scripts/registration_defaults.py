@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import time
 from pathlib import Path
 
@@ -114,22 +115,36 @@ def solve(pairs: list[dict], solver: str, mutual: bool, seed: int) -> list[dict]
     return solved
 
 
-def accepted(solved: list[dict], rule: AcceptanceConfig) -> dict[str, int]:
-    """``metrics.accepted_table`` of the solved pairs under ``rule``."""
+def _errors(solved: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """RTE (m) and RRE (deg) of the solved pairs."""
     rte = np.array([s['errors'].rte_m for s in solved])
     rre = np.array([s['errors'].rre_deg for s in solved])
+    return rte, rre
+
+
+def accepted(solved: list[dict], rule: AcceptanceConfig) -> dict[str, int]:
+    """``metrics.accepted_table`` of the solved pairs under ``rule``."""
     kept = [
         accept(s['result'], s['pair']['source'].xyz, s['pair']['target'].xyz, rule)[0]
         for s in solved
     ]
-    return accepted_table(rte, rre, kept)
+    return accepted_table(*_errors(solved), kept)
 
 
 def registered(solved: list[dict]) -> int:
     """Pairs within the protocol's success bounds."""
-    rte = np.array([s['errors'].rte_m for s in solved])
-    rre = np.array([s['errors'].rre_deg for s in solved])
-    return int(registration_success(rte, rre).sum())
+    return int(registration_success(*_errors(solved)).sum())
+
+
+def rule_rows(group: str, k: int, solved: list[dict]) -> list[str]:
+    """Table 2's rows: the poses each acceptance rule of the grid lets through."""
+    rows = []
+    for inliers, overlap in itertools.product(MIN_INLIERS, MIN_KEYPOINT_OVERLAP):
+        table = accepted(solved, AcceptanceConfig(min_inliers=inliers,
+                                                  min_keypoint_overlap=overlap))  # fmt: skip
+        rows.append(f'| {group} | {k} | {inliers} | {overlap} | {table["accepted"]} of '
+                    f'{len(solved)} | {_counts(table)} |')  # fmt: skip
+    return rows
 
 
 def _counts(table: dict[str, int]) -> str:
@@ -150,7 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.close:
         groups['close'] = validation_sets(args.close, close=True)
     seeds = ' / '.join(map(str, args.seeds))
-    solves, rules = [], []
+    print(f'| pairs | K | solve | registered, seeds {seeds} | accepted (the default rule): '
+          'right / wrong / flipped | median solve ms |')  # fmt: skip
+    print('|---|---|---|---|---|---|', flush=True)
+    rules = []
     for group, configs in groups.items():
         for k in args.k:
             pairs = {seed: keypoints(configs, k, seed) for seed in args.seeds}
@@ -158,27 +176,11 @@ def main(argv: list[str] | None = None) -> int:
                 solved = {seed: solve(pairs[seed], solver, mutual, seed) for seed in args.seeds}
                 pooled = [s for seed in args.seeds for s in solved[seed]]
                 per_seed = ' / '.join(str(registered(solved[seed])) for seed in args.seeds)
-                solves.append(
-                    f'| {group} | {k} | {name} | {per_seed} = {registered(pooled)} of '
-                    f'{len(pooled)} | {_counts(accepted(pooled, AcceptanceConfig()))} | '
-                    f'{np.median([s["ms"] for s in pooled]):.0f} |'
-                )
-                print(solves[-1], flush=True)
+                print(f'| {group} | {k} | {name} | {per_seed} = {registered(pooled)} of '
+                      f'{len(pooled)} | {_counts(accepted(pooled, AcceptanceConfig()))} | '
+                      f'{np.median([s["ms"] for s in pooled]):.0f} |', flush=True)  # fmt: skip
                 if solver == 'ransac' and mutual == PRODUCT_MUTUAL:
-                    for inliers in MIN_INLIERS:
-                        for overlap in MIN_KEYPOINT_OVERLAP:
-                            rule = AcceptanceConfig(
-                                min_inliers=inliers, min_keypoint_overlap=overlap
-                            )
-                            table = accepted(pooled, rule)
-                            rules.append(
-                                f'| {group} | {k} | {inliers} | {overlap} | '
-                                f'{table["accepted"]} of {len(pooled)} | {_counts(table)} |'
-                            )
-    print(f'\n| pairs | K | solve | registered, seeds {seeds} | accepted (the default rule): '
-          'right / wrong / flipped | median solve ms |')  # fmt: skip
-    print('|---|---|---|---|---|---|')
-    print('\n'.join(solves))
+                    rules += rule_rows(group, k, pooled)
     matches = 'mutual matches' if PRODUCT_MUTUAL else "the protocol's matches"
     print(f"\nThe product's solve (RANSAC on {matches}), seeds {seeds}, per acceptance rule:\n")
     print('| pairs | K | min_inliers | min_keypoint_overlap | accepted | '

@@ -424,7 +424,7 @@ def _product_table(rows: Sequence[dict]) -> dict:
     rte = np.array([r.get('product_rte_m', r['rte_m']) for r in rows], dtype=float)
     rre = np.array([r.get('product_rre_deg', r['rre_deg']) for r in rows], dtype=float)
     accepted = [r.get('accepted', True) for r in rows]
-    registered = int(registration_success(rte, rre).sum()) if len(rows) else 0
+    registered = int(registration_success(rte, rre).sum())
     return accepted_table(rte, rre, accepted) | {'registered': registered}
 
 
