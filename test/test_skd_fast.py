@@ -73,19 +73,34 @@ def test_relative_counts_do_not_see_a_uniformly_denser_scan():
     torch.testing.assert_close(rel[:, others], ab[:, others])
 
 
-def test_feature_kernel_matches_the_torch_reference():
+def test_density_weights_do_not_see_a_uniformly_denser_scan():
+    cloud = _scene(8000)
+    doubled = torch.cat([cloud, cloud])  # every cell holds twice the points
+    scales = (1.0, 2.0, 4.0)
+    for backend in ('numba', 'torch'):
+        once = shape_features(cloud, scales, backend=backend, density_cell=0.5)
+        twice = shape_features(doubled, scales, backend=backend, density_cell=0.5)
+        torch.testing.assert_close(twice[: len(cloud)], once, rtol=1e-4, atol=5e-4)
+        counts = [2 + 10 * s for s in range(3)]
+        plain = shape_features(cloud, scales, backend=backend)
+        assert (plain[:, counts] - once[:, counts]).median() > 0.5  # cells, not points
+
+
+@pytest.mark.parametrize('density_cell', [0.0, 0.6])
+def test_feature_kernel_matches_the_torch_reference(density_cell):
     # the CPU kernel accumulates in float64, torch in float32: the same features except where a
     # neighbourhood is a point or two (no spread: ratios of float noise), tolerated below
     cloud = _scene(seed=2)
     scales = FastConfig().scales
-    kernel = shape_features(cloud, scales, backend='numba')
-    reference = shape_features(cloud, scales, backend='torch')
+    kernel = shape_features(cloud, scales, backend='numba', density_cell=density_cell)
+    reference = shape_features(cloud, scales, backend='torch', density_cell=density_cell)
     spread = torch.stack([reference[:, 2 + 10 * i + 1] for i in range(len(scales))], 1)
     solid = (spread > 1e-3).all(dim=1)  # every scale's neighbourhood has a spread
     assert solid.float().mean() > 0.9
     torch.testing.assert_close(kernel[solid], reference[solid], rtol=1e-4, atol=5e-4)
     rows = torch.tensor([7, 2100, 3900])
-    torch.testing.assert_close(shape_features(cloud, scales, rows, backend='numba'), kernel[rows])
+    at_rows = shape_features(cloud, scales, rows, backend='numba', density_cell=density_cell)
+    torch.testing.assert_close(at_rows, kernel[rows])
 
 
 def test_feature_kernel_keeps_the_shipped_students_keypoints_on_a_kitti_scan():
@@ -188,7 +203,7 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     """``skd_train fast`` end to end on a tiny cache: logs, checkpoint, weights, resume.
 
     With SKD's labels and two sparser copies of each cloud: 3x the candidates, each with its
-    teacher target and label.
+    teacher target and label; density-weighted features, stored in the weights file.
     """
     from conftest import shared_data
 
@@ -200,7 +215,7 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     args = ['fast', '--real-root', str(root), '--cache', str(tmp_path / 'cache'),
             '--num-pairs', '10', '--num-candidates', '256', '--batch', '256', '--val-every', '2',
             '--threads', '1', '--out', str(out), '--scales', '1', '2',
-            '--label-weight', '0.5', '--sparse-copies', '2']  # fmt: skip
+            '--label-weight', '0.5', '--sparse-copies', '2', '--density-cell', '0.4']  # fmt: skip
     train_main([*args, '--max-steps', '4'])
     rows = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
     assert rows[0]['train_pairs'] == 8 and rows[0]['val_pairs'] == 2
@@ -210,7 +225,7 @@ def test_skd_train_fast_distils_a_loadable_student_and_resumes(tmp_path: Path):
     assert all(0.0 <= r['val_ms'] <= 1.0 for r in rows[1:] if 'val_ms' in r)
     assert load_checkpoint(out / 'checkpoint.pt')['step'] == 4
     student = SkdFastNet.load(out / 'skd_fast.pt', DEFAULT_WEIGHTS)
-    assert student.config.scales == (1.0, 2.0)
+    assert student.config.scales == (1.0, 2.0) and student.config.density_cell == 0.4
     assert student.metadata['skd_sha256'] == file_sha256(DEFAULT_SKD_WEIGHTS)
     config = PipelineConfig(skd_fast_weights=str(out / 'skd_fast.pt'), voxel_size=0.0)
     assert len(Pipeline(config).run(_scene(n=3000).numpy(), num_keypoints=32)) == 32

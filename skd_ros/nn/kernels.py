@@ -157,13 +157,16 @@ def _bits(table: np.ndarray) -> int:
 
 
 @_compiled()
-def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarray) -> None:
+def local_shape(
+    cloud: np.ndarray, rows: np.ndarray, edge: float, weight: np.ndarray, out: np.ndarray
+) -> None:
     """Write ``skd_fast``'s 10 shape features of scale ``edge`` at ``cloud[rows]`` into ``out``.
 
-    The quantities of ``skd_ros.nn.skd_fast_net._local_shape``: point moments summed per cell
-    (about the cell centre, in cell units), interpolated trilinearly at each point from the 8
-    cells around it, then the count, spread, shape ratios and eigenvalues of that neighbourhood.
-    Points that share a base cell (the first of their 8) share its 8 shifted cell moments.
+    The quantities of ``skd_ros.nn.skd_fast_net._local_shape``: point moments (each point's
+    times its ``weight``, (N,)) summed per cell (about the cell centre, in cell units),
+    interpolated trilinearly at each point from the 8 cells around it, then the count, spread,
+    shape ratios and eigenvalues of that neighbourhood. Points that share a base cell (the
+    first of their 8) share its 8 shifted cell moments.
     """
     grid = _scaled(cloud, edge)
     cell, key, low = _cells(grid)  # cells relative to ``low``
@@ -173,17 +176,17 @@ def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarra
         a = grid[i, 0] - (cell[i, 0] + low[0]) - 0.5
         b = grid[i, 1] - (cell[i, 1] + low[1]) - 0.5
         c = grid[i, 2] - (cell[i, 2] + low[2]) - 0.5
-        s = sums[group[i]]
-        s[0] += 1.0
-        s[1] += a
-        s[2] += b
-        s[3] += c
-        s[4] += a * a
-        s[5] += a * b
-        s[6] += a * c
-        s[7] += b * b
-        s[8] += b * c
-        s[9] += c * c
+        s, w = sums[group[i]], weight[i]
+        s[0] += w
+        s[1] += w * a
+        s[2] += w * b
+        s[3] += w * c
+        s[4] += w * a * a
+        s[5] += w * a * b
+        s[6] += w * a * c
+        s[7] += w * b * b
+        s[8] += w * b * c
+        s[9] += w * c * c
     # each point's base cell is its own cell or the one below on each axis (an octant bit)
     m = rows.shape[0]
     frac = np.empty((m, 3))
@@ -240,6 +243,20 @@ def local_shape(cloud: np.ndarray, rows: np.ndarray, edge: float, out: np.ndarra
                 for k in range(10):
                     moments[j, k] += w * v[corner, k]
     _shape_features(moments, frac, out)
+
+
+@_compiled()
+def cell_weights(cloud: np.ndarray, edge: float) -> np.ndarray:
+    """Each point's 1 / (points of ``cloud`` (N,3) in its grid cell of ``edge``) (N,) float64."""
+    _, key, _ = _cells(_scaled(cloud, edge))
+    group, keys, _, _ = _group(key)
+    count = np.zeros(keys.shape[0])
+    for i in range(group.shape[0]):
+        count[group[i]] += 1.0
+    weight = np.empty(group.shape[0])
+    for i in range(group.shape[0]):
+        weight[i] = 1.0 / count[group[i]]
+    return weight
 
 
 @_compiled()

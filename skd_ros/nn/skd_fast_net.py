@@ -43,15 +43,21 @@ class FastConfig:
 
     ``relative_count``: each scale's log point count less its median over the scan, so that a
     uniformly thinner scan gives the same features (files without the field: absolute counts).
+    ``density_cell`` > 0: each point weighs 1 / (points in its grid cell of that edge, m) in
+    the moments, so a neighbourhood counts the cells it occupies, which thinning or a coarser
+    grid change less than its points (files without the field: 0, every point weighs 1).
     """
 
     scales: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     hidden: int = 64
     relative_count: bool = False
+    density_cell: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.scales or min(self.scales) <= 0 or self.hidden < 1:
-            raise ValueError(f'FastConfig: scales must be > 0 and hidden >= 1: {self}')
+        if not self.scales or min(self.scales) <= 0 or self.hidden < 1 or self.density_cell < 0:
+            raise ValueError(
+                f'FastConfig: scales must be > 0, hidden >= 1, density_cell >= 0: {self}'
+            )
 
     @property
     def feature_dim(self) -> int:
@@ -64,33 +70,40 @@ def shape_features(
     scales: tuple[float, ...],
     rows: torch.Tensor | None = None,
     backend: str = 'auto',
+    density_cell: float = 0.0,
 ) -> torch.Tensor:
     """Features (M, 2 + 10 len(scales)) float32 of the points ``rows`` of ``cloud`` (N,3).
 
     ``rows`` None: every point. The cell moments are summed over all points; only the rows
-    asked for are interpolated. On the CPU the kernel ``skd_ros.nn.kernels.local_shape``
-    computes them (the same values to float rounding, ~5x faster); elsewhere torch.
+    asked for are interpolated. ``density_cell`` > 0: each point's moments weigh 1 / (points in
+    its cell of that edge) (``FastConfig``). On the CPU the kernels ``skd_ros.nn.kernels``
+    compute them (the same values to float rounding, ~5x faster); elsewhere torch.
     """
     cloud = cloud.float()
     at = cloud if rows is None else cloud[rows]
     parts = [at.norm(dim=1, keepdim=True).log1p(), at[:, 2:3]]
     if use_kernel(backend, cloud):  # backend: one of ops.KERNEL_BACKENDS
-        parts += _local_shapes_cpu(cloud, rows, scales)
+        parts += _local_shapes_cpu(cloud, rows, scales, density_cell)
     else:
-        parts += [_local_shape(cloud, at, h) for h in scales]
+        weight = _cell_weights(cloud, density_cell) if density_cell > 0 else None
+        parts += [_local_shape(cloud, at, h, weight) for h in scales]
     return torch.cat(parts, dim=1)
 
 
 def _local_shapes_cpu(
-    cloud: torch.Tensor, rows: torch.Tensor | None, scales: tuple[float, ...]
+    cloud: torch.Tensor, rows: torch.Tensor | None, scales: tuple[float, ...], density_cell: float
 ) -> list[torch.Tensor]:
     """``kernels.local_shape`` at every scale, the scales side by side (``nn.threads``)."""
     points = cloud.detach().contiguous().numpy()
     index = np.arange(len(points)) if rows is None else rows.cpu().numpy().astype(np.int64)
+    if density_cell > 0:
+        weight = kernels.cell_weights(points, density_cell)
+    else:
+        weight = np.ones(len(points))
     outs = [np.empty((len(index), SCALE_FEATURES), np.float32) for _ in scales]
     threads.run_parallel(
         [
-            functools.partial(kernels.local_shape, points, index, h, out)
+            functools.partial(kernels.local_shape, points, index, h, weight, out)
             for h, out in zip(scales, outs, strict=True)
         ]
     )
@@ -121,17 +134,31 @@ _LOWER = torch.tensor([3 * j + i for i, j in _PAIRS])  # the transposed places
 _CORNERS = torch.cartesian_prod(*[torch.tensor([0.0, 1.0])] * 3)  # (8,3) trilinear corners
 
 
-def _local_shape(cloud: torch.Tensor, at: torch.Tensor, h: float) -> torch.Tensor:
+def _cell_weights(cloud: torch.Tensor, edge: float) -> torch.Tensor:
+    """Each point's 1 / (points of ``cloud`` (N,3) in its grid cell of ``edge``) (N,)."""
+    _, inverse, counts = torch.unique(
+        _cell_key(torch.floor(cloud / edge)), return_inverse=True, return_counts=True
+    )
+    return 1.0 / counts[inverse].float()
+
+
+def _local_shape(
+    cloud: torch.Tensor, at: torch.Tensor, h: float, weight: torch.Tensor | None = None
+) -> torch.Tensor:
     """Return the 10 features of scale ``h`` at the points ``at`` (M,3).
 
-    Point moments are summed per cell of edge ``h`` (about the cell centre, in cell units) and
-    interpolated trilinearly at each point from the 8 cells around it, shifted to the point:
-    a smooth 2h-wide neighbourhood, so that the features move little when the grid does.
+    Point moments (times ``weight`` (N,), if given) are summed per cell of edge ``h`` (about
+    the cell centre, in cell units) and interpolated trilinearly at each point from the 8
+    cells around it, shifted to the point: a smooth 2h-wide neighbourhood, so that the
+    features move little when the grid does.
     """
     grid = cloud / h
     cell = torch.floor(grid)
     keys, inverse = torch.unique(_cell_key(cell), return_inverse=True)
-    sums = grid.new_zeros(len(keys), 10).index_add_(0, inverse, _moments(grid - cell - 0.5))
+    moments = _moments(grid - cell - 0.5)
+    if weight is not None:
+        moments = moments * weight[:, None]
+    sums = grid.new_zeros(len(keys), 10).index_add_(0, inverse, moments)
     point = at / h - 0.5
     base = torch.floor(point)
     frac = point - base
@@ -247,7 +274,9 @@ class SkdFastNet(nn.Module):
         ``shape_features``; with ``relative_count`` each count column less its median over
         ``rows`` (every point at inference, a random sample of them in training).
         """
-        features = shape_features(cloud, self.config.scales, rows)
+        features = shape_features(
+            cloud, self.config.scales, rows, density_cell=self.config.density_cell
+        )
         if self.config.relative_count and len(features):
             counts = [POINT_FEATURES + SCALE_FEATURES * s for s in range(len(self.config.scales))]
             features[:, counts] -= features[:, counts].median(dim=0).values

@@ -138,6 +138,7 @@ MODEL_HELPS = {
     'student.scales': 'feature scales, m',
     'student.hidden': 'MLP width',
     'student.relative_count': "log point counts less the scan's median (density-invariant)",
+    'student.density_cell': 'each point weighs 1 / its points in a cell of this edge (m; 0: 1)',
 }
 
 FEATNET = ('data_root', 'out', 'seed', 'device', 'threads', 'batch_size', 'lr', 'stage1_steps',
@@ -198,7 +199,7 @@ def _run_skd(args: argparse.Namespace) -> None:
 FAST = (*(f'data.pairs.{name}' for name in SKD_DATA if name != 'cache'), 'data.cache', 'seed',
         'threads', 'max_minutes', 'data.skd_weights', 'out', 'lr', 'batch', 'label_weight',
         'sparse_copies', 'max_steps', 'val_every', 'student.scales', 'student.hidden',
-        'student.relative_count')  # fmt: skip
+        'student.relative_count', 'student.density_cell')  # fmt: skip
 
 
 def _add_fast(sub: argparse._SubParsersAction) -> None:
