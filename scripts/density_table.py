@@ -5,7 +5,7 @@
 
 Each scan of ``real_scans/manifest.tsv`` (one per sensor kind) is given to the pipeline raw,
 voxelised at 0.3 and 0.5 m (grid averages: ``skd_ros.nn.ops.voxel_downsample``), and randomly
-thinned to 30 % of its points. Per variant: the median range of the keypoints beside the raw
+thinned to 30 % of its points. Per variant: the keypoints' range quartiles beside the raw
 scan's, and the repeatability of the raw scan's keypoints in the variant's (``metrics.
 repeatability``, 0.5 m, same frame). The reference is the raw scan against itself moved by
 0.1 m (another voxel grid): a detector "keeps its repeatability" when a variant reaches
@@ -65,34 +65,37 @@ def table(
     """Markdown rows of one detector: reference, then each variant, means over the scans."""
     config = PipelineConfig(detector=detector, num_keypoints=k, skd_fast_weights=skd_fast_weights)
     pipeline = Pipeline(config.validate())
-    rows: dict[str, list[tuple[float, float, float]]] = {}
+    rows: dict[str, list[np.ndarray]] = {}
     for points in scans.values():
         raw = pipeline.run(points).xyz
         inputs = {'raw, moved 0.1 m (reference)': pipeline.run(points + SHIFT).xyz - SHIFT}
         inputs |= {name: pipeline.run(cloud).xyz for name, cloud in variants(points).items()}
         for name, found in inputs.items():
+            rep = repeatability(raw, found, np.eye(4))
             rows.setdefault(name, []).append(
-                (_median_range(raw), _median_range(found), repeatability(raw, found, np.eye(4)))
+                np.r_[_range_quartiles(raw), _range_quartiles(found), rep]
             )
-    reference = np.mean([r[2] for r in rows['raw, moved 0.1 m (reference)']])
+    reference = np.mean([r[-1] for r in rows['raw, moved 0.1 m (reference)']])
     lines = [
-        f'**{detector}** (K = {k}, {len(scans)} scans)',
+        f'**{detector}** (K = {k}, {len(scans)} scans; range quartiles: means over the scans)',
         '',
-        '| input | median keypoint range, raw -> input (m) | repeatability vs raw | '
-        'of the reference |',
+        '| input | keypoint range quartiles 25 / 50 / 75 %, raw -> input (m) | '
+        'repeatability vs raw | of the reference |',
         '|---|---|---|---|',
     ]
     for name, values in rows.items():
-        raw_range, found_range, rep = np.mean(values, axis=0)
-        lines.append(
-            f'| {name} | {raw_range:.1f} -> {found_range:.1f} | {rep:.3f} | '
-            f'{rep / max(reference, 1e-9):.0%} |'
-        )
+        *quartiles, rep = np.mean(values, axis=0)
+        ranges = f'{_metres(quartiles[:3])} -> {_metres(quartiles[3:])}'
+        lines.append(f'| {name} | {ranges} | {rep:.3f} | {rep / max(reference, 1e-9):.0%} |')
     return lines + ['']
 
 
-def _median_range(xyz: np.ndarray) -> float:
-    return float(np.median(np.linalg.norm(xyz, axis=1)))
+def _range_quartiles(xyz: np.ndarray) -> np.ndarray:
+    return np.quantile(np.linalg.norm(xyz, axis=1), [0.25, 0.5, 0.75])
+
+
+def _metres(quartiles: list[float]) -> str:
+    return ' / '.join(f'{q:.1f}' for q in quartiles)
 
 
 def main(argv: list[str] | None = None) -> int:
