@@ -189,7 +189,7 @@ def test_nms_cell_spreads_the_keypoints_one_per_cell():
 def test_min_vertical_share_puts_flat_neighbourhoods_last():
     """Off, the student takes open ground; on (the default), points near vertical structure."""
     cloud = _scene(n=6000, seed=3)
-    share = shape_features(cloud, SkdFastNet.load().config.scales)[:, VERTICAL_SHARE].numpy()
+    share = SkdFastNet.load().features(cloud)[:, VERTICAL_SHARE].numpy()  # the detector's column
     common = {'detector': 'skd_fast', 'voxel_size': 0.0, 'nms_cell': 0.5}
     plain = Pipeline(PipelineConfig(min_vertical_share=0.0, **common)).run(cloud.numpy(), 64)
     upright = Pipeline(PipelineConfig(**common)).run(cloud.numpy(), 64)  # the default, 0.15
