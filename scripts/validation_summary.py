@@ -3,7 +3,9 @@
     python scripts/validation_summary.py OUT [OUT ...]
 
 Wide and close: pairs the product registers (its mutual matches; the protocol's count in
-brackets) and the mean over sets of MS@1m (each set weighs the same),
+brackets), the poses its acceptance rule hands on (right / wrong / flipped, RRE > 90 deg: a
+choice must not buy registrations with wrong poses) and the mean over sets of MS@1m (each set
+weighs the same),
 from each set's latest ``skd_replay`` run (its one detector at its one K; a wide seed's runs lie
 in ``wide_sN/replay/``, ``scripts/wide_validation.sh``'s layout); the walk: loops,
 wrong loops, loop recall, ATE of the odometry alone and with the loops; the relocalisation:
@@ -16,7 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-Row = tuple[int, int, int, float]  # product registered, protocol registered, pairs, MS@1m
+# product registered, protocol registered, pairs, MS@1m, accepted right, wrong, flipped
+Row = tuple[int, int, int, float, int, int, int]
 
 
 def replay_row(run: Path) -> Row:
@@ -27,9 +30,10 @@ def replay_row(run: Path) -> Row:
     detectors = json.loads((run / 'latest' / 'results.json').read_text())['detectors']
     (by_k,) = detectors.values()
     (row,) = by_k.values()
-    registration = row['registration']
-    product = row['accepted'].get('registered', registration['successes'])
-    return product, registration['successes'], registration['pairs'], row['matching_score_1m']
+    registration, accepted = row['registration'], row['accepted']
+    product = accepted.get('registered', registration['successes'])
+    return (product, registration['successes'], registration['pairs'], row['matching_score_1m'],
+            accepted['right'], accepted['wrong'], accepted['flipped'])  # fmt: skip
 
 
 def split_rows(folder: Path) -> dict[str, Row]:
@@ -38,15 +42,25 @@ def split_rows(folder: Path) -> dict[str, Row]:
 
 
 def total(rows: dict[str, Row]) -> str:
-    """Return 'registered (protocol) of pairs, mean MS@1m' (each set, seed weighing the same)."""
-    product, protocol = sum(r[0] for r in rows.values()), sum(r[1] for r in rows.values())
-    pairs = sum(r[2] for r in rows.values())
-    return f'{product} ({protocol}) of {pairs}, {sum(r[3] for r in rows.values()) / len(rows):.4f}'
+    """Return 'registered (protocol) of pairs; right / wrong / flipped, mean MS@1m'.
+
+    The mean weighs each set (and seed) the same.
+    """
+    product, protocol, pairs, ms, right, wrong, flipped = (
+        sum(r[i] for r in rows.values()) for i in range(7)
+    )
+    return (
+        f'{product} ({protocol}) of {pairs}; accepted {right} / {wrong} / {flipped}, '
+        f'{ms / len(rows):.4f}'
+    )
 
 
 def per_set(rows: dict[str, Row]) -> str:
-    """Return 'name registered(protocol)/MS@1m' per set."""
-    return ' '.join(f'{name[:10]}:{r[0]}({r[1]})/{r[3]:.3f}' for name, r in rows.items())
+    """Return 'name registered(protocol)/MS@1m' per set, '!wrong/flipped' where any."""
+    return ' '.join(
+        f'{name[:10]}:{r[0]}({r[1]})/{r[3]:.3f}' + (f'!{r[5]}/{r[6]}' if r[5] else '')
+        for name, r in rows.items()
+    )
 
 
 def walk_summary(folder: Path) -> str:
@@ -76,8 +90,8 @@ def main(argv: list[str]) -> int:
     if not argv:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
-    print('| run | part | registered (protocol), mean MS@1m / the walk / relocalisation | '
-          'per set |')  # fmt: skip
+    print('| run | part | registered (protocol); accepted right / wrong / flipped, mean MS@1m '
+          '/ the walk / relocalisation | per set |')  # fmt: skip
     print('|---|---|---|---|')
     for out in map(Path, argv):
         seeds = []
