@@ -94,7 +94,7 @@ def _range_quartiles(xyz: np.ndarray) -> np.ndarray:
     return np.quantile(np.linalg.norm(xyz, axis=1), [0.25, 0.5, 0.75])
 
 
-def _metres(quartiles: list[float]) -> str:
+def _metres(quartiles: np.ndarray) -> str:
     return ' / '.join(f'{q:.1f}' for q in quartiles)
 
 

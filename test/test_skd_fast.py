@@ -77,11 +77,11 @@ def test_density_weights_do_not_see_a_uniformly_denser_scan():
     cloud = _scene(8000)
     doubled = torch.cat([cloud, cloud])  # every cell holds twice the points
     scales = (1.0, 2.0, 4.0)
+    counts = [2 + 10 * s for s in range(3)]
     for backend in ('numba', 'torch'):
         once = shape_features(cloud, scales, backend=backend, density_cell=0.5)
         twice = shape_features(doubled, scales, backend=backend, density_cell=0.5)
         torch.testing.assert_close(twice[: len(cloud)], once, rtol=1e-4, atol=5e-4)
-        counts = [2 + 10 * s for s in range(3)]
         plain = shape_features(cloud, scales, backend=backend)
         assert (plain[:, counts] - once[:, counts]).median() > 0.5  # cells, not points
 
